@@ -1,0 +1,147 @@
+"""Stage 1, RTO (Eq. 56): the economic optimal-control problem for the nominal trajectory.
+
+Direct multiple shooting with CasADi ``Opti`` and IPOPT over piecewise-constant inputs on the
+batch grid; the shooting constraints use the same RK4 step map as the simulator, so
+re-simulating the returned inputs reproduces the returned states.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ilcirl_core.plant import BatchPlant, FloatArray
+from ilcirl_core.simulate import Simulator
+
+#: IPOPT return statuses accepted as a solution
+ACCEPTED_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+class RTOError(RuntimeError):
+    """The RTO solve failed; ``status`` carries IPOPT's return status."""
+
+    def __init__(self, status: str, message: str) -> None:
+        super().__init__(f"RTO solve failed with IPOPT status {status!r}: {message}")
+        self.status = status
+
+
+@dataclass(frozen=True)
+class RTOResult:
+    """The nominal trajectory and how it was obtained.
+
+    Attributes
+    ----------
+    t
+        Time grid, h, shape ``(N + 1,)``.
+    x
+        States ``x_nom(0..N)``, shape ``(N + 1, n_x)``.
+    u
+        Inputs ``u_nom(0..N-1)``, shape ``(N, n_u)``.
+    objective
+        Value of Eq. 56 at the optimum.
+    status
+        IPOPT return status.
+    iterations
+        IPOPT iterations.
+    solve_time_s
+        Wall time of the solve, s.
+    """
+
+    t: FloatArray
+    x: FloatArray
+    u: FloatArray
+    objective: float
+    status: str
+    iterations: int
+    solve_time_s: float
+
+
+def solve_rto(
+    plant: BatchPlant,
+    sim: Simulator,
+    *,
+    initial_u: float | FloatArray = 1.0,
+    tol: float = 1e-8,
+    max_iter: int = 500,
+) -> RTOResult:
+    """Solve Eq. 56 by direct multiple shooting.
+
+    Parameters
+    ----------
+    plant
+        The batch process (bounds, objective, initial state).
+    sim
+        Simulator whose RK4 step map defines the shooting constraints.
+    initial_u
+        Initial guess of the input (scalar or ``(N, n_u)``).
+    tol, max_iter
+        IPOPT tolerance and iteration limit.
+
+    Returns
+    -------
+    RTOResult
+        The optimal nominal trajectory.
+
+    Raises
+    ------
+    RTOError
+        If IPOPT does not converge to a (locally) optimal, feasible point.
+    """
+    N, nx, nu = sim.steps, plant.nx, plant.nu
+    opti = ca.Opti()
+    X = opti.variable(nx, N + 1)
+    U = opti.variable(nu, N)
+    d0 = ca.DM.zeros(plant.nd)
+    opti.subject_to(X[:, 0] == plant.x0)
+    for k in range(N):  # shooting gaps, Eq. 1 in its nonlinear form
+        opti.subject_to(X[:, k + 1] == sim.step_fn(X[:, k], U[:, k], d0))
+    for i in range(nu):
+        opti.subject_to(opti.bounded(plant.u_lb[i], U[i, :], plant.u_ub[i]))  # Eq. 54
+    for j in range(nx):  # Eq. 55 (and any other finite state bound)
+        lo, hi = plant.x_lb[j], plant.x_ub[j]
+        if np.isfinite(lo):
+            opti.subject_to(X[j, 1:] >= lo)
+        if np.isfinite(hi):
+            opti.subject_to(X[j, 1:] <= hi)
+    obj = plant.objective
+    J = obj.input_cost * ca.sumsqr(U)
+    for j, sp, w in zip(obj.terminal_states, obj.setpoints, obj.terminal_weights, strict=True):
+        J += w * (X[j, N] - sp) ** 2  # Eq. 56
+    opti.minimize(J)
+    U0 = (
+        np.broadcast_to(np.asarray(initial_u, float), (N, nu))
+        if np.ndim(initial_u)
+        else np.full((N, nu), float(initial_u))
+    )
+    opti.set_initial(U, U0.T)
+    opti.set_initial(X, sim.rollout(U0).T)
+    opti.solver(
+        "ipopt",
+        {"print_time": False, "expand": True},
+        {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter},
+    )
+    t0 = time.perf_counter()
+    try:
+        sol = opti.solve()
+    except RuntimeError as err:
+        stats = opti.stats()
+        raise RTOError(str(stats.get("return_status", "unknown")), str(err)) from None
+    elapsed = time.perf_counter() - t0
+    stats = sol.stats()
+    status = str(stats["return_status"])
+    if status not in ACCEPTED_STATUSES:
+        raise RTOError(status, "not an accepted solver status")
+    x = np.asarray(sol.value(X)).reshape(nx, N + 1).T
+    u = np.asarray(sol.value(U)).reshape(nu, N).T
+    return RTOResult(
+        t=np.linspace(0.0, sim.dt * N, N + 1),
+        x=x,
+        u=u,
+        objective=float(sol.value(J)),
+        status=status,
+        iterations=int(stats["iter_count"]),
+        solve_time_s=elapsed,
+    )
