@@ -55,8 +55,8 @@ ilc:
   batches: 60
   mode: both
   compare_modes: true
-  P0_scale: 1.0
-  qp_solver: osqp
+  P0_scale: 25.0    # prior variance (K^2) of the unknown disturbance per step (5 K std)
+  qp_solver: qpoases
   soft_state_penalty: 1.0e6
   input_move_weight: 0.0
 ppo:                # Table 2
@@ -70,6 +70,7 @@ ppo:                # Table 2
   clip_range: 0.2
   hidden: 100
   observe_time: false
+  max_grad_norm: 0.5   # SB3 default, per parameter group (not in the paper)
 pretrain:
   method: bc
   episodes: 200
@@ -77,6 +78,7 @@ pretrain:
   bc_batches: 50
   bc_epochs: 300
   bc_lr: 1.0e-3
+  eval_episodes: 3   # held-out batches for the imitation error
 online:             # Algorithm 2
   episodes: 1000    # K
   alpha: 10.0
@@ -85,3 +87,4 @@ online:             # Algorithm 2
   log_std_init: -1.0
   baseline_tracking_weight: 1.0
   seeds: [0]
+  reward_signal: estimate   # T in Table 3: Kalman estimate (Eq. 45)

@@ -139,8 +139,12 @@ class ILCConfig(_Frozen):
     batches: int = Field(60, ge=1, le=100000, description="batches of the ILC study")
     mode: Literal["both", "b2b", "within"] = Field("both", description="informer layers used")
     compare_modes: bool = Field(True, description="also run each layer alone and open loop")
-    P0_scale: float = Field(1.0, gt=0, description="prior P_0 = P0_scale * Q_k (one batch)")
-    qp_solver: Literal["osqp", "qpoases", "hpipm"] = Field("osqp", description="CasADi conic")
+    P0_scale: float = Field(
+        25.0, gt=0, description="prior P_0: white disturbance of this variance (K^2) per step"
+    )
+    qp_solver: Literal["qpoases", "osqp"] = Field(
+        "qpoases", description="CasADi conic plugin for the ILC QP (qpoases: exact active set)"
+    )
     soft_state_penalty: float = Field(
         1e6, gt=0, description="penalty on temperature-bound slack (soft constraints)"
     )
@@ -162,6 +166,9 @@ class PPOConfig(_Frozen):
     clip_range: float = Field(0.2, gt=0, lt=1)
     hidden: int = Field(100, ge=1, le=4096, description="units per hidden layer (2 layers)")
     observe_time: bool = Field(False, description="append normalized time to observations")
+    max_grad_norm: float = Field(
+        0.5, gt=0, description="gradient-norm limit, applied to actor and critic groups separately"
+    )
 
 
 class PretrainConfig(_Frozen):
@@ -173,6 +180,9 @@ class PretrainConfig(_Frozen):
     bc_batches: int = Field(50, ge=1, description="informer batches collected for BC")
     bc_epochs: int = Field(300, ge=1)
     bc_lr: float = Field(1e-3, gt=0, lt=1)
+    eval_episodes: int = Field(
+        3, ge=1, description="held-out informer batches for the imitation error of each agent"
+    )
 
 
 class OnlineConfig(_Frozen):
@@ -187,6 +197,10 @@ class OnlineConfig(_Frozen):
         1.0, ge=0, description="weight of -(T - T_ref)^2 in the PPO baseline reward"
     )
     seeds: tuple[int, ...] = Field((0,), min_length=1, description="seeds of stages 5-6")
+    reward_signal: Literal["estimate", "measured", "true"] = Field(
+        "estimate",
+        description="T fed to Table 3: Kalman estimate (Eq. 45's x_hat), noisy measurement, or true",
+    )
 
 
 class ExperimentConfig(_Frozen):

@@ -225,3 +225,41 @@ def ltv_from_tables(plant: BatchPlant, rto: Tables, ltv: Tables) -> LTVModel:
     F = single("F", len(plant.online_outputs))
     C = single("C", len(plant.quality_outputs))
     return ltv_model_from_matrices(A, B_u, B_d, F, C, x_nom, u_nom)
+
+
+# ---------------------------------------------------------------------------------- stage 3
+def run_ilc_study(
+    cfg: ExperimentConfig, rto: Tables, ltv: Tables, progress: Progress | None = None
+) -> StageOutput:
+    """Stage 3: the hierarchical KF-ILC on the nonlinear plant vs its layers and open loop."""
+    from ilcirl_core.ilc_study import run_ilc_study as _study
+
+    plant = model_plant(cfg)
+    model = ltv_from_tables(plant, rto, ltv)
+    sim = make_simulator(cfg, true_plant(cfg))
+    traj, met, summary = _study(cfg, model, plant, sim, progress=progress)
+    series = pd.DataFrame(
+        {
+            "step": met["batch"].astype("int64"),
+            "metric": met["mode"] + "/" + met["metric"],
+            "value": met["value"].astype(float),
+        }
+    )
+    tail = max(1, min(10, cfg.ilc.batches // 2))
+    last = met[met["batch"] >= cfg.ilc.batches - tail]
+    agg = last.groupby(["mode", "metric"])["value"].mean()
+    metrics = {
+        f"{mode}/{name}_last{tail}": float(v)
+        for (mode, name), v in agg.items()
+        if name in ("mse_T", "cost", "CB_final", "T_violations", "fallbacks", "est_rmse_T")
+    }
+    return StageOutput(
+        tables={"trajectories": traj, "metrics": met, "summary": summary},
+        metrics=metrics,
+        series=series,
+        summary={
+            "batches": cfg.ilc.batches,
+            "modes": sorted(met["mode"].unique().tolist()),
+            **metrics,
+        },
+    )

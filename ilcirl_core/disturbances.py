@@ -1,0 +1,83 @@
+"""Disturbance and measurement model of Section 2.2 and Section 4.2 (Eqs. 8-9).
+
+The plant's cooling-water inlet deviates from its nominal value by
+``d_k = d̄_k + v_k`` (Eq. 8): a repetitive part ``d̄`` (−5 K in Section 4.2, unknown to the
+controller) that drifts from batch to batch as a random walk ``d̄_{k+1} = d̄_k + w_k``
+(Eq. 9), plus within-batch white noise ``v_k``. Online measurements ``z = F x + m`` and lab
+measurements ``y = C x(T_f) + n`` carry white noise. Every draw comes from the generator
+passed in.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ilcirl_core.config import DisturbanceConfig
+from ilcirl_core.plant import BatchPlant, FloatArray
+
+
+class DisturbanceProcess:
+    """Batch-by-batch generator of the disturbance trajectory ``d_k`` (Eqs. 8-9).
+
+    Parameters
+    ----------
+    cfg
+        Disturbance settings (offset, variances, random-walk options).
+    steps
+        Steps per batch ``N``.
+    nominal_TJ0
+        The nominal cooling-water inlet the model assumes, K.
+    rng
+        Source of every random draw.
+    nd
+        Disturbance dimension (1 for the reactor).
+    """
+
+    def __init__(
+        self,
+        cfg: DisturbanceConfig,
+        steps: int,
+        nominal_TJ0: float,
+        rng: np.random.Generator,
+        nd: int = 1,
+    ) -> None:
+        self.cfg = cfg
+        self.rng = rng
+        self.d_bar0 = np.full((steps, nd), cfg.TJ0_actual - nominal_TJ0)
+        self.d_bar = self.d_bar0.copy()
+        self.sigma_v = np.sqrt(cfg.variance("v"))
+        self.sigma_w = np.sqrt(cfg.variance("w"))
+
+    def next_batch(self) -> FloatArray:
+        """Disturbance of the coming batch, ``d_k = d̄_k + v_k`` (Eq. 8), shape ``(N, n_d)``.
+
+        Advances the repetitive part by one step of the random walk (Eq. 9) afterwards.
+        """
+        v = self.sigma_v * self.rng.standard_normal(self.d_bar.shape)
+        d = self.d_bar + v
+        if self.cfg.random_walk:
+            if self.cfg.random_walk_shape == "per_step":
+                w = self.sigma_w * self.rng.standard_normal(self.d_bar.shape)
+            else:
+                w = np.full(self.d_bar.shape, self.sigma_w * self.rng.standard_normal())
+            self.d_bar = self.d_bar + w  # Eq. 9
+            if self.cfg.random_walk_bound is not None:
+                b = self.cfg.random_walk_bound
+                self.d_bar = self.d_bar0 + np.clip(self.d_bar - self.d_bar0, -b, b)
+        return d
+
+
+def measure_online(
+    x: FloatArray, plant: BatchPlant, cfg: DisturbanceConfig, rng: np.random.Generator
+) -> FloatArray:
+    """Online measurement ``z(t) = F x(t) + m(t)`` (Eq. 1), absolute units."""
+    idx = list(plant.online_outputs)
+    return np.asarray(x)[idx] + np.sqrt(cfg.variance("m")) * rng.standard_normal(len(idx))
+
+
+def measure_lab(
+    x_final: FloatArray, plant: BatchPlant, cfg: DisturbanceConfig, rng: np.random.Generator
+) -> FloatArray:
+    """Lab measurement at batch end ``y = C x(T_f) + n`` (Eq. 1), absolute units."""
+    idx = list(plant.quality_outputs)
+    return np.asarray(x_final)[idx] + np.sqrt(cfg.variance("n")) * rng.standard_normal(len(idx))
