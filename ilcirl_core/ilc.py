@@ -56,7 +56,8 @@ class QPSolution:
 class ILCQP:
     """The economic ILC QP of Eqs. 34/42 with objective Eq. 57, built once.
 
-    Decision variables are the absolute inputs ``u ∈ R^{N n_u}`` and one slack ``s``. With the lifted prediction ``x̂(N|t) = x̂ + Ψ_u (u − u_cur)``:
+    Decision variables are the absolute inputs ``u ∈ R^{N n_u}`` and one slack ``s``. With
+    the lifted prediction ``x̂(N|t) = x̂ + Ψ_u (u − u_cur)``:
 
     .. math::
 
