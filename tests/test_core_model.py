@@ -29,8 +29,14 @@ def test_paper_yaml_holds_the_papers_constants():
     cfg = load_config(ROOT / "configs" / "paper.yaml")
     r = cfg.reactor
     assert (r.alpha1, r.alpha2, r.E1, r.E2, r.R) == (4000.0, 6.2e5, 5000.0, 10000.0, 2.0)
-    assert (r.lambda1, r.lambda2, r.Cp, r.CJ, r.rho, r.rhoJ) == (-1.8e5, -2.25e5, 1000, 1000,
-                                                                 0.8, 0.8)
+    assert (r.lambda1, r.lambda2, r.Cp, r.CJ, r.rho, r.rhoJ) == (
+        -1.8e5,
+        -2.25e5,
+        1000,
+        1000,
+        0.8,
+        0.8,
+    )
     assert (r.V, r.VJ, r.Ao, r.how) == (1200.0, 1200.0, 525.0, 10850.0)
     assert r.x0 == (1.0, 0.0, 323.0, 323.0)  # Eq. 53
     assert (r.F_min, r.F_max, r.T_min, r.T_max) == (0, 10, 298, 378)  # Eqs. 54-55
@@ -38,11 +44,18 @@ def test_paper_yaml_holds_the_papers_constants():
     assert abs(cfg.dt_h * 60 - 1.5) < 1e-12  # 1.5 min
     assert (cfg.rto.CB_sp, cfg.rto.flow_cost, cfg.rto.terminal_weight) == (0.58, 0.05, 1200)
     d = cfg.disturbance
-    assert (d.TJ0_actual, d.v, d.w, d.m, d.n, d.spec) == (318, 0.3, 0.4, 0.06, 0.005,
-                                                          "variance")
+    assert (d.TJ0_actual, d.v, d.w, d.m, d.n, d.spec) == (318, 0.3, 0.4, 0.06, 0.005, "variance")
     p = cfg.ppo  # Table 2
-    assert (p.critic_lr, p.actor_lr, p.n_epochs, p.gamma, p.ent_coef, p.batch_size, p.n_steps,
-            p.clip_range) == (1e-4, 5e-5, 10, 0.99, 0.02, 64, 2048, 0.2)
+    assert (
+        p.critic_lr,
+        p.actor_lr,
+        p.n_epochs,
+        p.gamma,
+        p.ent_coef,
+        p.batch_size,
+        p.n_steps,
+        p.clip_range,
+    ) == (1e-4, 5e-5, 10, 0.99, 0.02, 64, 2048, 0.2)
     assert cfg.online.episodes == 1000  # K
 
 
@@ -87,9 +100,11 @@ def test_config_is_frozen_and_hash_tracks_values():
 
 
 def test_core_imports_neither_prefect_nor_mlflow():
-    code = ("import sys, ilcirl_core, ilcirl_core.stages, ilcirl_core.ilc, ilcirl_core.ilc_study;"
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('prefect', 'mlflow')];"
-            "print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, ilcirl_core, ilcirl_core.stages, ilcirl_core.ilc, ilcirl_core.ilc_study;"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('prefect', 'mlflow')];"
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
 
@@ -104,8 +119,11 @@ def _rhs_numpy(x, F, d, r):
     k2 = r.alpha2 * np.exp(-r.E2 / (r.R * T))
     QJ = r.how * 60 * r.Ao * (T - TJ)
     sign = -1.0 if r.second_reaction_heat == "as_printed" else 1.0
-    dT = (-r.lambda1) / (r.rho * r.Cp) * k1 * CA**2 + sign * (-r.lambda2) / (r.rho * r.Cp) * \
-        k2 * CB - QJ / (r.V * r.rho * r.Cp)
+    dT = (
+        (-r.lambda1) / (r.rho * r.Cp) * k1 * CA**2
+        + sign * (-r.lambda2) / (r.rho * r.Cp) * k2 * CB
+        - QJ / (r.V * r.rho * r.Cp)
+    )
     dTJ = F * 3600 / r.VJ * (r.TJ0_nominal + d - TJ) + QJ / (r.CJ * r.VJ * r.rhoJ)
     return np.array([-k1 * CA**2, k1 * CA**2 - k2 * CB, dT, dTJ])
 
@@ -116,8 +134,9 @@ def test_reactor_rhs_matches_independent_transcription(sign):
     plant = make_batch_reactor(cfg)
     rng = np.random.default_rng(0)
     for _ in range(20):
-        x = np.array([rng.uniform(0, 1), rng.uniform(0, 1), rng.uniform(300, 370),
-                      rng.uniform(300, 370)])
+        x = np.array(
+            [rng.uniform(0, 1), rng.uniform(0, 1), rng.uniform(300, 370), rng.uniform(300, 370)]
+        )
         F, d = rng.uniform(0, 10), rng.normal(0, 3)
         got = np.asarray(plant.rhs(x, [F], [d])).ravel()
         np.testing.assert_allclose(got, _rhs_numpy(x, F, d, cfg.reactor), rtol=1e-12)
@@ -158,8 +177,14 @@ def test_batch_matches_solve_ivp_to_1e6():
     x = plant.x0.copy()
     ref = [x]
     for t in range(cfg.time.steps):  # piecewise-constant input: integrate interval by interval
-        sol = solve_ivp(lambda _t, y, u=U[t], d=D[t]: np.asarray(plant.rhs(y, [u], [d])).ravel(),
-                        (0, cfg.dt_h), x, method="LSODA", rtol=1e-10, atol=1e-12)
+        sol = solve_ivp(
+            lambda _t, y, u=U[t], d=D[t]: np.asarray(plant.rhs(y, [u], [d])).ravel(),
+            (0, cfg.dt_h),
+            x,
+            method="LSODA",
+            rtol=1e-10,
+            atol=1e-12,
+        )
         x = sol.y[:, -1]
         ref.append(x)
     ref = np.array(ref)
@@ -198,8 +223,9 @@ def test_rto_solves_within_bounds_and_resimulates(paper_rto):
     assert rto.summary["status"] == "Solve_Succeeded"
     x, u = stages.nominal_from_tables(plant, rto.tables)
     assert np.all(u >= cfg.reactor.F_min - 1e-8) and np.all(u <= cfg.reactor.F_max + 1e-8)
-    assert np.all(x[:, 2] >= cfg.reactor.T_min - 1e-6) and np.all(x[:, 2] <= cfg.reactor.T_max
-                                                                  + 1e-6)
+    assert np.all(x[:, 2] >= cfg.reactor.T_min - 1e-6) and np.all(
+        x[:, 2] <= cfg.reactor.T_max + 1e-6
+    )
     sim = stages.make_simulator(cfg, plant)
     np.testing.assert_allclose(sim.rollout(u), x, rtol=1e-7, atol=1e-9)
     assert abs(plant.objective.value(x[-1], u) - rto.summary["objective"]) < 1e-8
@@ -266,7 +292,7 @@ def test_lifted_prediction_equals_step_by_step_propagation():
     nx = model.nx
     for j in (0, 10, 39):
         assert np.all(model.Psi_u[: j * nx, j] == 0)
-        np.testing.assert_array_equal(model.Psi_u[j * nx:(j + 1) * nx, j], model.B_u[j][:, 0])
+        np.testing.assert_array_equal(model.Psi_u[j * nx : (j + 1) * nx, j], model.B_u[j][:, 0])
     np.testing.assert_array_equal(model.Gamma[:, -nx:], model.C)
 
 
