@@ -1,0 +1,65 @@
+"""Stage 1, ``rto``: the economic optimum of Eq. 56, the nominal trajectory."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+from prefect import task
+
+from ilcirl_core.config import ExperimentConfig
+from ilcirl_core.stages import STAGE_READS, Progress, StageOutput, Tables, run_rto
+from tasks._stage import StageSpec, stage_state, task_options
+from tasks.store import Manifest
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+    from prefect.states import State
+
+
+def _compute(
+    cfg: ExperimentConfig, upstream: Mapping[str, Tables], progress: Progress
+) -> StageOutput:
+    return run_rto(cfg)
+
+
+def _figures(out: StageOutput) -> dict[str, Figure]:
+    from matplotlib.figure import Figure
+
+    traj = out.tables["trajectory"]
+    fig = Figure(figsize=(8, 6))
+    axes = fig.subplots(3, 1, sharex=True)
+    axes[0].plot(traj["t"], traj["C_A"], label="C_A")
+    axes[0].plot(traj["t"], traj["C_B"], label="C_B")
+    axes[0].set_ylabel("mol/L")
+    axes[1].plot(traj["t"], traj["T"], label="T")
+    axes[1].plot(traj["t"], traj["T_J"], label="T_J")
+    axes[1].set_ylabel("K")
+    axes[2].step(traj["t"], traj["F"], where="post", label="F")
+    axes[2].set_ylabel("L/s")
+    axes[2].set_xlabel("t [h]")
+    for ax in axes:
+        ax.legend(loc="best")
+    fig.suptitle("RTO nominal trajectory")
+    return {"trajectory": fig}
+
+
+SPEC = StageSpec(
+    name="rto",
+    version=1,
+    reads=STAGE_READS["rto"],
+    compute=_compute,
+    figures=_figures,
+    description="economic optimal control (Eq. 56): nominal trajectory, solver status",
+)
+
+
+@task(**task_options(SPEC))
+def run(
+    cfg: ExperimentConfig,
+    upstream: Mapping[str, Manifest] | None = None,
+    refresh: bool = False,
+    parent_run_id: str | None = None,
+) -> State:
+    """Prefect task of stage 1; the result is the artifact's manifest (see ``tasks._stage``)."""
+    return stage_state(SPEC, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id)

@@ -1,0 +1,152 @@
+"""One settings object that owns every piece of state the pipeline writes.
+
+All paths are absolute and live under the project's ``data/`` folder by default; each can
+be moved by an environment variable:
+
+===============================  ===========================================  ==============
+environment variable             what                                         default
+===============================  ===========================================  ==============
+``ILCIRL_DATA_DIR``              root of all generated state                  ``<repo>/data``
+``ILCIRL_ARTIFACT_ROOT``         content-addressed stage artifacts            ``<data>/artifacts``
+``ILCIRL_PREFECT_HOME``          Prefect home (its SQLite DB, profiles)       ``<data>/prefect``
+``ILCIRL_PREFECT_RESULTS``       Prefect result storage (JSON manifests)      ``<prefect>/results``
+``MLFLOW_TRACKING_URI``          MLflow tracking store or server              ``sqlite:///<data>/mlflow.db``
+``ILCIRL_MLFLOW_ARTIFACTS``      MLflow artifact location of the experiment   ``<data>/mlruns``
+``ILCIRL_EXPERIMENT``            MLflow experiment name                       ``ilcirl``
+===============================  ===========================================  ==============
+
+``<repo>`` is the source checkout this package was installed from (editable install), so
+``ilcirl`` finds the repository's ``data/`` from any working directory. Outside a checkout
+it falls back to the current directory.
+
+Prefect reads its settings when it is first imported, so :func:`apply_prefect_env` must run
+before that: ``tasks/__init__.py`` and ``flows/__init__.py`` call it on import.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger("ilcirl")
+
+#: Prefect settings we set only when the user has not (``os.environ.setdefault``)
+PREFECT_DEFAULTS: dict[str, str] = {
+    # telemetry off: also removes "database is locked" noise from the heartbeat (#18934)
+    "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+    # the first migration of a fresh SQLite DB can take far longer than the default 20 s
+    "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "120",
+    # tasks called outside a flow (``.fn``, notebooks) should not warn about the API
+    "PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW": "ignore",
+}
+
+
+def _repo_root() -> Path:
+    here = Path(__file__).resolve().parent.parent
+    if (here / "pyproject.toml").is_file() and (here / "ilcirl_core").is_dir():
+        return here
+    return Path.cwd().resolve()
+
+
+def _path_env(name: str, default: Path) -> Path:
+    raw = os.environ.get(name, "").strip()
+    return Path(raw).expanduser().resolve() if raw else default
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Every state location of the pipeline (absolute paths).
+
+    Attributes
+    ----------
+    repo_root
+        The source checkout (or the working directory outside one).
+    data_dir
+        Root of all generated state.
+    artifact_root
+        ``<stage>/<key>/`` artifact folders live here.
+    prefect_home
+        ``PREFECT_HOME``: Prefect's SQLite database and profiles.
+    prefect_results
+        Prefect result storage; the cache records (small JSON manifests) are files here.
+    mlflow_tracking_uri
+        Tracking store: embedded SQLite by default, or an ``http(s)://`` server.
+    mlflow_artifact_location
+        Artifact location (URI) given to the experiment when it is created.
+    experiment
+        MLflow experiment name.
+    """
+
+    repo_root: Path
+    data_dir: Path
+    artifact_root: Path
+    prefect_home: Path
+    prefect_results: Path
+    mlflow_tracking_uri: str
+    mlflow_artifact_location: str
+    experiment: str
+
+    @classmethod
+    def from_env(cls) -> Settings:
+        """Build the settings from the environment (see the module docstring)."""
+        repo = _repo_root()
+        data = _path_env("ILCIRL_DATA_DIR", repo / "data")
+        prefect_home = _path_env("ILCIRL_PREFECT_HOME", data / "prefect")
+        uri = os.environ.get("MLFLOW_TRACKING_URI", "").strip() or f"sqlite:///{data}/mlflow.db"
+        return cls(
+            repo_root=repo,
+            data_dir=data,
+            artifact_root=_path_env("ILCIRL_ARTIFACT_ROOT", data / "artifacts"),
+            prefect_home=prefect_home,
+            prefect_results=_path_env("ILCIRL_PREFECT_RESULTS", prefect_home / "results"),
+            mlflow_tracking_uri=uri,
+            mlflow_artifact_location=_path_env("ILCIRL_MLFLOW_ARTIFACTS", data / "mlruns").as_uri(),
+            experiment=os.environ.get("ILCIRL_EXPERIMENT", "").strip() or "ilcirl",
+        )
+
+    @property
+    def locks_dir(self) -> Path:
+        """Folder of the inter-process lock files (artifact keys, store initialisation)."""
+        return self.data_dir / "locks"
+
+    def describe(self) -> dict[str, str]:
+        """The settings as strings (for logs and ``ilcirl status``)."""
+        return {k: str(v) for k, v in self.__dict__.items()}
+
+
+def get_settings() -> Settings:
+    """The current settings, read from the environment on every call (cheap)."""
+    return Settings.from_env()
+
+
+def apply_prefect_env(settings: Settings | None = None) -> Settings:
+    """Point Prefect at the project's state folders; call before Prefect is imported.
+
+    Sets ``PREFECT_HOME`` and ``PREFECT_RESULTS_LOCAL_STORAGE_PATH`` from ``settings`` (so
+    Prefect never writes into ``~/.prefect``), and the defaults of :data:`PREFECT_DEFAULTS`
+    unless the user set them. If Prefect was already imported, its global settings are
+    refreshed so the new values take effect.
+
+    Parameters
+    ----------
+    settings
+        Settings to apply; default :func:`get_settings`.
+
+    Returns
+    -------
+    Settings
+        The applied settings.
+    """
+    s = settings or get_settings()
+    os.environ["PREFECT_HOME"] = str(s.prefect_home)
+    os.environ["PREFECT_RESULTS_LOCAL_STORAGE_PATH"] = str(s.prefect_results)
+    for name, value in PREFECT_DEFAULTS.items():
+        os.environ.setdefault(name, value)
+    if "prefect.context" in sys.modules:
+        from prefect.context import refresh_global_settings_context
+
+        refresh_global_settings_context()
+    return s
