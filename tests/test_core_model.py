@@ -13,8 +13,8 @@ from ilcirl_core import stages
 from ilcirl_core.config import ConfigError, ExperimentConfig, config_from_dict, load_config
 from ilcirl_core.ltv import (
     identify_ltv_from_data,
-    linearize_step,
     lift,
+    linearize_step,
     propagate_ltv,
 )
 from ilcirl_core.plants.batch_reactor import make_batch_reactor
@@ -214,7 +214,7 @@ def test_step_batched_and_rollout_agree_with_single_steps():
 
 @pytest.fixture(scope="module")
 def paper_rto():
-    cfg, rto, ltv, plant, model = rto_ltv("paper")
+    cfg, rto, _ltv, plant, _model = rto_ltv("paper")
     return cfg, rto, plant
 
 
@@ -263,7 +263,7 @@ def test_rto_failure_raises_with_ipopt_status():
 
 
 def test_jacobians_match_central_finite_differences():
-    cfg, rto, ltv, plant, model = rto_ltv("paper")
+    cfg, _rto, _ltv, plant, model = rto_ltv("paper")
     sim = stages.make_simulator(cfg, plant)
     for t in (0, 7, 25, 39):
         x, u = model.x_nom[t], model.u_nom[t]
@@ -282,7 +282,7 @@ def test_jacobians_match_central_finite_differences():
 
 
 def test_lifted_prediction_equals_step_by_step_propagation():
-    cfg, rto, ltv, plant, model = rto_ltv("paper")
+    _cfg, _rto, _ltv, _plant, model = rto_ltv("paper")
     rng = np.random.default_rng(3)
     du, d, dx0 = rng.normal(size=(40, 1)), rng.normal(size=(40, 1)), rng.normal(size=4)
     lifted = model.predict(du, d, dx0)
@@ -297,7 +297,7 @@ def test_lifted_prediction_equals_step_by_step_propagation():
 
 
 def test_identification_recovers_matrices_from_ltv_data():
-    cfg, rto, ltv, plant, model = rto_ltv("paper")
+    _cfg, _rto, _ltv, _plant, model = rto_ltv("paper")
     rng = np.random.default_rng(4)
     M = 12
     dX = np.zeros((M, 41, 4))
@@ -314,7 +314,7 @@ def test_identification_recovers_matrices_from_ltv_data():
 
 
 def test_identification_from_small_nonlinear_perturbations():
-    cfg, rto, ltv, plant, model = rto_ltv("paper")
+    cfg, _rto, _ltv, plant, model = rto_ltv("paper")
     sim = stages.make_simulator(cfg, plant)
     rng = np.random.default_rng(5)
     M, eps = 16, 1e-4
@@ -324,13 +324,13 @@ def test_identification_from_small_nonlinear_perturbations():
         x0 = model.x_nom[0] + eps * rng.normal(size=4) * [1e-2, 1e-2, 1, 1]
         X = sim.rollout(model.u_nom + dU[b], D[b], x0=x0)
         dX[b] = X - model.x_nom
-    A, Bu, _ = identify_ltv_from_data(dX, dU, D)
+    _A, Bu, _ = identify_ltv_from_data(dX, dU, D)
     rel = np.linalg.norm(Bu - model.B_u) / np.linalg.norm(model.B_u)
     assert rel < 1e-2
 
 
 def test_lifted_model_predicts_the_plant_response():
-    cfg, rto, ltv, plant, model = rto_ltv("paper")
+    _cfg, _rto, ltv, _plant, _model = rto_ltv("paper")
     v = ltv.tables["validation"]
     assert list(v["state"]) == ["C_A", "C_B", "T", "T_J"]
     assert np.all(np.isfinite(v["rel_error"])) and v["rel_error"].max() < 0.2
@@ -338,7 +338,7 @@ def test_lifted_model_predicts_the_plant_response():
 
 
 def test_linearize_and_lift_round_trip_through_tables():
-    cfg, rto, ltv, plant, model = rto_ltv("paper")
+    cfg, _rto, _ltv, plant, model = rto_ltv("paper")
     sim = stages.make_simulator(cfg, plant)
     A, Bu, Bd = linearize_step(sim, model.x_nom, model.u_nom)
     np.testing.assert_array_equal(A, model.A)

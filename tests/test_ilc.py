@@ -11,7 +11,7 @@ from scipy.optimize import minimize
 from ilcirl_core import stages
 from ilcirl_core.config import DisturbanceConfig, ILCConfig
 from ilcirl_core.disturbances import DisturbanceProcess
-from ilcirl_core.ilc import HierarchicalILC, ILCQP
+from ilcirl_core.ilc import ILCQP, HierarchicalILC
 from ilcirl_core.ilc_study import run_batch
 from ilcirl_core.kalman import (
     batch_noise_covariance,
@@ -77,7 +77,7 @@ def test_joseph_update_equals_textbook_forms_and_selected_variant():
 
 
 def test_sequential_updates_equal_the_batch_update_of_eqs_29_33():
-    cfg, _, _, plant, model = rto_ltv("paper")
+    _cfg, _, _, _plant, model = rto_ltv("paper")
     N, nx = model.N, model.nx
     Q = batch_noise_covariance(model.Psi_d, np.eye(1), np.zeros((1, 1)), N) + 1e-9 * np.eye(N * nx)
     rng = np.random.default_rng(2)
@@ -105,7 +105,7 @@ def test_sequential_updates_equal_the_batch_update_of_eqs_29_33():
 
 
 def test_step_noise_covariances_sum_to_the_batch_covariance():
-    cfg, _, _, _, model = rto_ltv("paper")
+    _cfg, _, _, _, model = rto_ltv("paper")
     Rw, Rv = np.array([[0.4]]), np.array([[0.3]])
     Qt = step_noise_covariances(model.Psi_d, Rw, Rv, model.N)
     np.testing.assert_allclose(
@@ -128,7 +128,7 @@ def _predicted_T(model, x_hat, u_cur, u):
 
 
 def test_qp_solution_satisfies_bounds_and_matches_an_independent_solver(qp_setup):
-    cfg, plant, model, qp = qp_setup
+    _cfg, _plant, model, qp = qp_setup
     rng = np.random.default_rng(3)
     u_cur = model.u_nom.ravel()
     for t in (0, 13):
@@ -166,7 +166,7 @@ def test_qp_solution_satisfies_bounds_and_matches_an_independent_solver(qp_setup
 def test_active_temperature_bound_is_respected(qp_setup):
     from dataclasses import replace
 
-    cfg, plant, model, _ = qp_setup
+    _cfg, plant, model, _ = qp_setup
     # a plant whose upper bound (355 K) lies below the nominal peak (≈361 K): must bind
     tight = replace(plant, x_ub=np.array([np.inf, np.inf, 355.0, np.inf]))
     qp = ILCQP(model, tight)
@@ -203,7 +203,7 @@ def _linear_plant_batch(model, u, dbar):
 
 
 def test_b2b_ilc_reaches_the_optimum_under_a_pure_repetitive_disturbance():
-    cfg, _, _, plant, model = rto_ltv("paper")
+    _cfg, _, _, plant, model = rto_ltv("paper")
     noise = DisturbanceConfig(v=1e-10, w=0.0, m=1e-10, n=1e-10, random_walk=False)
     informer = HierarchicalILC(model, plant, ILCConfig(mode="b2b"), noise)
     dbar = np.full((40, 1), -5.0)
@@ -260,7 +260,7 @@ def test_informer_api_errors_are_clear():
     informer = HierarchicalILC(model, plant, cfg.ilc, cfg.disturbance)
     with pytest.raises(ValueError, match="needs the online measurement"):
         informer.action(1, None)
-    with pytest.raises(ValueError, match="outside 0..39"):
+    with pytest.raises(ValueError, match=r"outside 0\.\.39"):
         informer.action(40, np.zeros(2))
     with pytest.raises(ValueError, match="must follow action"):
         informer.apply(5, np.zeros(1))
