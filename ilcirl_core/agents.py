@@ -24,9 +24,10 @@ Optimizer
 
 from __future__ import annotations
 
+import contextlib
 import io
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
@@ -37,8 +38,10 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import Schedule
 
-from ilcirl_core.config import ExperimentConfig, PretrainConfig
-from ilcirl_core.plant import FloatArray
+from ilcirl_core.config import DisturbanceConfig, ExperimentConfig, ILCConfig, PretrainConfig
+from ilcirl_core.kalman import batch_noise_covariance, kf_update_selected, step_noise_covariances
+from ilcirl_core.ltv import LTVModel
+from ilcirl_core.plant import BatchPlant, FloatArray
 
 #: half-width of the Box declared to SB3 (raw units; ±1 is the flow range)
 RAW_ACTION_BOUND = 3.0
@@ -178,6 +181,21 @@ def raw_action_space() -> gym.spaces.Box:
 
 
 # ------------------------------------------------------------------------- PPO, Table 2
+@contextlib.contextmanager
+def torch_threads(n: int = 1) -> Iterator[None]:
+    """Run a block with ``n`` torch threads, restoring the previous count afterwards.
+
+    The networks are tiny; on a shared CPU one thread is several times faster than two
+    (thread hand-off dominates), and the stages use it for every training run.
+    """
+    old = th.get_num_threads()
+    th.set_num_threads(n)
+    try:
+        yield
+    finally:
+        th.set_num_threads(old)
+
+
 class GroupClippedAdam(th.optim.Adam):
     """Adam that clips the gradient norm of each parameter group to its ``max_grad_norm``."""
 
@@ -565,12 +583,168 @@ class FusedController:
         self.informer.end_batch(z_N, y_lab)
 
 
+class BatchKalmanFilter:
+    """The informer's Kalman filter without its QP (cascade of Section 3.2.3).
+
+    The same recursion as :class:`ilcirl_core.ilc.HierarchicalILC` in modes ``"both"`` and
+    ``"within"``: whole-batch deviation estimate ``x̂`` with covariance ``P``; per step the
+    online update (Eqs. 37-41) and the prediction with the applied input (Eqs. 35-36); at
+    batch end the ``z(N)`` and lab updates, whose posterior starts the next batch
+    (``"both"``) or is discarded (``"within"``).
+
+    Parameters
+    ----------
+    model
+        Lifted LTV model.
+    plant
+        The controller's plant model (output maps).
+    ilc_cfg, dist_cfg
+        ``ILCConfig`` (``mode``, ``P0_scale``) and ``DisturbanceConfig`` (variances).
+    """
+
+    def __init__(
+        self, model: LTVModel, plant: BatchPlant, ilc_cfg: ILCConfig, dist_cfg: DisturbanceConfig
+    ) -> None:
+        if ilc_cfg.mode == "b2b":
+            raise ValueError("the lean filter supports ilc.mode 'both' and 'within' only")
+        self.model, self.mode = model, ilc_cfg.mode
+        N, nx, nd = model.N, model.nx, plant.nd
+        self.N, self.nx, self.nu = N, nx, plant.nu
+        R_w = dist_cfg.variance("w") * np.eye(nd) if dist_cfg.random_walk else np.zeros((nd, nd))
+        R_v = dist_cfg.variance("v") * np.eye(nd)
+        self.Q_t = step_noise_covariances(model.Psi_d, R_w, R_v, N)  # Eq. 36
+        Q_k = batch_noise_covariance(model.Psi_d, R_w, R_v, N)  # Eq. 28
+        self.R_m = max(dist_cfg.variance("m"), 1e-12) * np.eye(len(plant.online_outputs))
+        self.R_n = max(dist_cfg.variance("n"), 1e-12) * np.eye(len(plant.quality_outputs))
+        self.P0 = ilc_cfg.P0_scale * Q_k + 1e-12 * np.eye(N * nx)
+        self.z_nom = model.x_nom[1:, list(plant.online_outputs)]
+        self.y_nom = model.x_nom[-1, list(plant.quality_outputs)]
+        self.online_idx = np.array([[t * nx + j for j in plant.online_outputs] for t in range(N)])
+        self.quality_idx = np.array([(N - 1) * nx + j for j in plant.quality_outputs])
+        self.x_post = np.zeros(N * nx)
+        self.P_post = self.P0.copy()
+        self.u_last = model.u_nom.reshape(-1).copy()
+        self.start_batch()
+
+    def start_batch(self) -> None:
+        """Prior of a new batch: the last posterior (``both``) or the fresh prior."""
+        if self.mode == "within":
+            self.x_hat, self.P = np.zeros(self.N * self.nx), self.P0.copy()
+            self.u_cur = self.model.u_nom.reshape(-1).copy()
+        else:
+            self.x_hat, self.P = self.x_post.copy(), self.P_post.copy()
+            self.u_cur = self.u_last.copy()
+
+    def update(self, t: int, z: FloatArray) -> None:
+        """Online measurement update with ``z(t)``, ``t ≥ 1`` (Eqs. 37-41)."""
+        idx = self.online_idx[t - 1]
+        e = np.asarray(z, float) - self.z_nom[t - 1] - self.x_hat[idx]  # Eq. 37
+        up = kf_update_selected(self.x_hat, self.P, idx, e, self.R_m)
+        self.x_hat, self.P = up.x, up.P
+
+    def apply(self, t: int, u: FloatArray) -> None:
+        """Prediction with the applied input of step ``t`` (Eqs. 35-36)."""
+        sl = slice(t * self.nu, (t + 1) * self.nu)
+        du = np.atleast_1d(np.asarray(u, float)) - self.u_cur[sl]
+        self.x_hat = self.x_hat + self.model.Psi_u[:, sl] @ du  # Eq. 35
+        self.P = self.P + self.Q_t[t]  # Eq. 36
+        self.u_cur[sl] = np.atleast_1d(np.asarray(u, float))
+
+    def end_batch(self, z_N: FloatArray, y_lab: FloatArray) -> None:
+        """Terminal online and lab updates (Eq. 29's terminal part); keep the posterior."""
+        self.update(self.N, z_N)
+        e = np.asarray(y_lab, float) - self.y_nom - self.x_hat[self.quality_idx]
+        up = kf_update_selected(self.x_hat, self.P, self.quality_idx, e, self.R_n)
+        self.x_hat, self.P = up.x, up.P
+        self.x_post, self.P_post = self.x_hat.copy(), self.P.copy()
+        self.u_last = self.u_cur.copy()
+
+    def estimate(self, t: int) -> FloatArray:
+        """Absolute estimate of ``x(t)`` (``x0`` at ``t = 0``)."""
+        if t == 0:
+            return np.asarray(self.model.x_nom[0], float).copy()
+        return self.model.x_nom[t] + self.x_hat[(t - 1) * self.nx : t * self.nx]
+
+
+class LeanController:
+    """Dependency-light deployment form of the trained agent (issue 7, item 4).
+
+    The actor's weights evaluated with numpy (:class:`NumpyActor`) on the scaled estimate
+    of a :class:`BatchKalmanFilter` (no QP, no torch at run time). ``act`` returns the
+    deterministic agent-alone flow, clipped to the bounds; it equals
+    ``flow_from_raw(PPO.predict(obs, deterministic=True))`` to float tolerance.
+
+    Parameters
+    ----------
+    actor
+        The exported actor.
+    kf
+        The filter (keeps learning batch to batch through :meth:`end_batch`).
+    scaler
+        The observation scaler used in training.
+    u_lb, u_ub
+        Flow bounds, L/s.
+    """
+
+    def __init__(
+        self,
+        actor: NumpyActor,
+        kf: BatchKalmanFilter,
+        scaler: ObservationScaler,
+        u_lb: float = 0.0,
+        u_ub: float = 10.0,
+    ) -> None:
+        self.actor, self.kf, self.scaler = actor, kf, scaler
+        self.u_lb, self.u_ub = u_lb, u_ub
+        self.t = 0
+        self.last_obs: np.ndarray | None = None
+
+    @classmethod
+    def from_model(
+        cls, model: PPO, ltv_model: LTVModel, plant: BatchPlant, cfg: ExperimentConfig
+    ) -> LeanController:
+        """Export ``model``'s actor and build the filter of ``cfg``."""
+        return cls(
+            NumpyActor(model.policy),
+            BatchKalmanFilter(ltv_model, plant, cfg.ilc, cfg.disturbance),
+            make_scaler(cfg),
+            float(plant.u_lb[0]),
+            float(plant.u_ub[0]),
+        )
+
+    def reset(self) -> None:
+        """Start a batch."""
+        self.kf.start_batch()
+        self.t = 0
+
+    def act(self, measurement: np.ndarray | None) -> np.ndarray:
+        """Flow for the current step given its online measurement (ignored at ``t = 0``)."""
+        t = self.t
+        if t > 0:
+            if measurement is None:
+                raise ValueError(f"act at t={t} needs the online measurement")
+            self.kf.update(t, measurement)
+        obs = self.scaler(self.kf.estimate(t), t)
+        self.last_obs = obs
+        raw = float(np.ravel(self.actor(obs))[0])
+        u = float(np.clip(flow_from_raw(raw, self.u_lb, self.u_ub), self.u_lb, self.u_ub))
+        self.kf.apply(t, np.array([u]))
+        self.t += 1
+        return np.array([u])
+
+    def end_batch(self, z_N: np.ndarray, y_lab: np.ndarray) -> None:
+        """Close the batch with the terminal and lab measurements."""
+        self.kf.end_batch(z_N, y_lab)
+
+
 __all__: Sequence[str] = (
     "RAW_ACTION_BOUND",
     "BCResult",
+    "BatchKalmanFilter",
     "FusedController",
     "GroupClippedAdam",
     "IlcirlPPO",
+    "LeanController",
     "NumpyActor",
     "ObservationScaler",
     "TwoGroupPolicy",
@@ -590,4 +764,5 @@ __all__: Sequence[str] = (
     "save_agent",
     "set_log_std",
     "theta_weight",
+    "torch_threads",
 )

@@ -199,7 +199,7 @@ class OnlineConfig(_Frozen):
     seeds: tuple[int, ...] = Field((0,), min_length=1, description="seeds of stages 5-6")
     reward_signal: Literal["estimate", "measured", "true"] = Field(
         "estimate",
-        description="T fed to Table 3: Kalman estimate (Eq. 45's x_hat), noisy measurement, or true",
+        description="T in Table 3: Kalman estimate (Eq. 45's x_hat), noisy measurement or true",
     )
 
 
