@@ -152,6 +152,28 @@ class ILCQP:
         self._solver = ca.conic(
             "ilc_qp", solver, {"h": self._H_dm.sparsity(), "a": self._A_dm.sparsity()}, opts
         )
+        # one packed input vector (g, lba, uba, lbx, ubx, x0, lam_x0, lam_a0) and one packed
+        # output (x, lam_x, lam_a) with H and A embedded as constants: a single numpy<->DM
+        # conversion per solve instead of ten (the conversions dominated the call)
+        nv, na = self.nv, 2 * nc
+        self._sizes = [nv, na, na, nv, nv, nv, nv, na]
+        packed = ca.MX.sym("qp_args", sum(self._sizes))
+        part = ca.vertsplit(packed, [0, *np.cumsum(self._sizes).tolist()])
+        res = self._solver(
+            h=ca.MX(self._H_dm),
+            g=part[0],
+            a=ca.MX(self._A_dm),
+            lba=part[1],
+            uba=part[2],
+            lbx=part[3],
+            ubx=part[4],
+            x0=part[5],
+            lam_x0=part[6],
+            lam_a0=part[7],
+        )
+        self._packed_fn = ca.Function(
+            "ilc_qp_packed", [packed], [ca.vertcat(res["x"], res["lam_x"], res["lam_a"])]
+        )
         self._x0 = np.zeros(self.nv)
         self._lam_x0 = np.zeros(self.nv)
         self._lam_a0 = np.zeros(2 * nc)
@@ -202,27 +224,29 @@ class ILCQP:
         ubx[past] = u_cur[past]
         x0 = self._x0.copy()
         x0[: N * nu] = np.clip(x0[: N * nu], lbx[: N * nu], ubx[: N * nu])
-        sol = self._solver(
-            h=self._H_dm,
-            g=g,
-            a=self._A_dm,
-            lba=lba,
-            uba=uba,
-            lbx=lbx,
-            ubx=ubx,
-            x0=x0,
-            lam_x0=self._lam_x0,
-            lam_a0=self._lam_a0,
-        )
-        ok = bool(self._solver.stats().get("success", False))
-        z = np.asarray(sol["x"]).ravel()
-        if not ok or not np.all(np.isfinite(z)):
+        args = np.concatenate([g, lba, uba, lbx, ubx, x0, self._lam_x0, self._lam_a0])
+        out = np.asarray(self._packed_fn(np.clip(args, -1e20, 1e20))).ravel()
+        nv = self.nv
+        z = out[:nv]
+        # the solver's status is not exposed through the packed call: accept the solution
+        # only if it is primally feasible (bounds and rows, to a tolerance)
+        ok = bool(np.all(np.isfinite(z)))
+        if ok:
+            Az = self.A @ z
+            tol = 1e-6
+            ok = bool(
+                np.all(z >= lbx - tol)
+                and np.all(z <= ubx + tol)
+                and np.all(Az >= lba - tol)
+                and np.all(Az <= uba + tol)
+            )
+        if not ok:
             # explicit fallback: keep the current plan (past fixed), clipped to bounds
             u = np.clip(u_cur, lbx[: N * nu], ubx[: N * nu])
             return QPSolution(u.reshape(N, nu), 0.0, self.objective(x_hat, u_cur, u), True, False)
         self._x0 = z
-        self._lam_x0 = np.asarray(sol["lam_x"]).ravel()
-        self._lam_a0 = np.asarray(sol["lam_a"]).ravel()
+        self._lam_x0 = out[nv : 2 * nv]
+        self._lam_a0 = out[2 * nv :]
         u = np.clip(z[: N * nu], lbx[: N * nu], ubx[: N * nu])
         s = max(float(z[-1]), 0.0)
         return QPSolution(
