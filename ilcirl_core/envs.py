@@ -42,6 +42,8 @@ from ilcirl_core.simulate import Simulator
 #: seed streams (second entry of the generator seed)
 PRETRAIN_STREAM = 4
 ONLINE_STREAM = 5
+#: held-out realizations for evaluating imitation after pretraining
+PRETRAIN_EVAL_STREAM = 6
 
 #: keys of the per-episode metrics (``info["episode_metrics"]`` at the end of an episode)
 EPISODE_METRICS: tuple[str, ...] = (
@@ -82,8 +84,11 @@ class _BatchEnv(gym.Env[np.ndarray, np.ndarray]):
         model_plant: BatchPlant,
         *,
         seed: int | None = None,
+        stream: int | None = None,
     ) -> None:
         super().__init__()
+        if stream is not None:
+            self.stream = int(stream)
         self.cfg = cfg
         self.model = model
         self.model_plant = model_plant
@@ -230,6 +235,11 @@ class _BatchEnv(gym.Env[np.ndarray, np.ndarray]):
             "fallbacks": float(self.informer.fallbacks),
         }
 
+    def trajectory(self) -> tuple[FloatArray, FloatArray]:
+        """True states ``x(0..t)`` ``(t+1, n_x)`` and applied inputs ``(t, n_u)`` so far."""
+        assert self._ep is not None
+        return np.asarray(self._ep.x), np.asarray(self._ep.u).reshape(-1, 1)
+
     def informer_raw_action(self) -> np.ndarray:
         """The raw action whose flow equals the informer's current proposal."""
         return np.array([agents.raw_from_flow(self._u_ilc, self.u_lb, self.u_ub)], np.float32)
@@ -274,8 +284,9 @@ class _NonlinearPlantEnv(_BatchEnv):
         sim: Simulator,
         *,
         seed: int | None = None,
+        stream: int | None = None,
     ) -> None:
-        super().__init__(cfg, model, model_plant, seed=seed)
+        super().__init__(cfg, model, model_plant, seed=seed, stream=stream)
         self.sim = sim
 
     def _plant_reset(self) -> FloatArray:
@@ -294,6 +305,8 @@ class OnlineFusionEnv(_NonlinearPlantEnv):
         Config, LTV model, the controller's plant model, and the simulator of the true plant.
     seed
         Default seed of the first reset (``cfg.seed`` if omitted).
+    stream
+        Seed stream of the realizations (:data:`ONLINE_STREAM` if omitted).
     K
         Total episodes of Eq. 44 (``cfg.online.episodes`` if omitted).
     theta_override
@@ -308,10 +321,11 @@ class OnlineFusionEnv(_NonlinearPlantEnv):
         sim: Simulator,
         *,
         seed: int | None = None,
+        stream: int | None = None,
         K: int | None = None,
         theta_override: float | None = None,
     ) -> None:
-        super().__init__(cfg, model, model_plant, sim, seed=seed)
+        super().__init__(cfg, model, model_plant, sim, seed=seed, stream=stream)
         self.K = cfg.online.episodes if K is None else int(K)
         self.theta_override = theta_override
 
@@ -340,7 +354,9 @@ class PlantEnv(_NonlinearPlantEnv):
         return agents.baseline_reward(T_err, o.beta, o.baseline_tracking_weight)
 
 
-def run_episode(env: _BatchEnv, policy: Any | None = None) -> dict[str, float]:
+def run_episode(
+    env: _BatchEnv, policy: Any | None = None, seed: int | None = None
+) -> dict[str, float]:
     """Run one episode and return its metrics.
 
     Parameters
@@ -351,10 +367,12 @@ def run_episode(env: _BatchEnv, policy: Any | None = None) -> dict[str, float]:
         ``obs -> raw action`` callable, an SB3 model (deterministic actions), or None for
         the informer's own proposal as the action (with ``theta_override=1`` in
         :class:`OnlineFusionEnv` this is the informer alone).
+    seed
+        Passed to ``env.reset`` (restarts the experiment sequence when given).
     """
     from stable_baselines3.common.base_class import BaseAlgorithm
 
-    obs, _ = env.reset()
+    obs, _ = env.reset(seed=seed)
     done = False
     metrics: dict[str, float] = {}
     while not done:

@@ -1,0 +1,309 @@
+"""Environments and controllers on the real informer (quick config)."""
+
+from __future__ import annotations
+
+import warnings
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.env_checker import check_env
+
+from ilcirl_core import agents, envs, stages
+from ilcirl_core.config import load_config
+from ilcirl_core.disturbances import DisturbanceProcess, measure_lab, measure_online
+from ilcirl_core.ilc import HierarchicalILC
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    with agents.torch_threads(1):
+        yield
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    cfg = load_config("configs/quick.yaml", ["ppo.n_steps=80", "ppo.batch_size=40"])
+    rto = stages.run_rto(cfg)
+    ltv = stages.run_ltv(cfg, rto.tables)
+    plant = stages.model_plant(cfg)
+    model = stages.ltv_from_tables(plant, rto.tables, ltv.tables)
+    sim = stages.make_simulator(cfg, stages.true_plant(cfg))
+    return SimpleNamespace(cfg=cfg, plant=plant, model=model, sim=sim)
+
+
+def make(ctx, kind: str, **kw):
+    if kind == "pretrain":
+        return envs.PretrainEnv(ctx.cfg, ctx.model, ctx.plant, **kw)
+    if kind == "fusion":
+        return envs.OnlineFusionEnv(ctx.cfg, ctx.model, ctx.plant, ctx.sim, **kw)
+    return envs.PlantEnv(ctx.cfg, ctx.model, ctx.plant, ctx.sim, **kw)
+
+
+@pytest.fixture(scope="module")
+def agent(ctx):
+    """A briefly trained agent whose deterministic flow is in the interior of the range."""
+    env = make(ctx, "fusion", seed=0)
+    m = agents.make_ppo(ctx.cfg, env, seed=0, log_std_init=-1.0)
+    with th.no_grad():
+        m.policy.action_net.bias.fill_(-0.85)  # about 0.75 L/s, near the nominal flow
+    m.learn(80)
+    return m
+
+
+@pytest.mark.parametrize("kind", ["pretrain", "fusion", "plant"])
+def test_check_env(ctx, kind):
+    env = make(ctx, kind)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env, warn=True, skip_render_check=True)
+    # the only warning is the intended one: the box is wider than [-1, 1] on purpose
+    other = [str(w.message) for w in caught if "symmetric and normalized Box" not in str(w.message)]
+    assert other == []
+
+
+@pytest.mark.parametrize("kind", ["pretrain", "fusion", "plant"])
+def test_episode_is_one_truncated_batch(ctx, kind):
+    env = make(ctx, kind, seed=1)
+    obs, info = env.reset(seed=1)
+    assert env.observation_space.contains(obs)
+    np.testing.assert_allclose(obs, env.scaler(ctx.model.x_nom[0], 0))
+    steps, trunc, term = 0, False, False
+    while not (trunc or term):
+        obs, r, term, trunc, info = env.step(np.array([-0.8], np.float32))
+        steps += 1
+        assert np.isfinite(r) and env.observation_space.contains(obs)
+        assert {"u_ilc", "a", "a_raw", "theta", "u"} <= set(info)
+    assert (steps, term, trunc) == (ctx.model.N, False, True)
+    m = info["episode_metrics"]
+    assert set(envs.EPISODE_METRICS) <= set(m)
+    X, U = env.trajectory()
+    assert m["econ_cost"] == pytest.approx(ctx.plant.objective.value(X[-1], U))  # Eq. 57
+    assert m["CB_final"] == X[-1, 1]
+    assert m["mse_T"] == pytest.approx(np.mean((X[1:, 2] - ctx.model.x_nom[1:, 2]) ** 2))
+    assert env.episode_log[-1] == m
+    with pytest.raises(RuntimeError, match="batch is over"):
+        env.step(np.array([0.0], np.float32))
+
+
+def test_pretrain_plant_is_lifted_ltv_driven_by_informer(ctx):
+    env = make(ctx, "pretrain", seed=2)
+    env.reset(seed=2)
+    for _ in range(2):  # the second batch: the informer has learned from the first
+        rewards, trunc = [], False
+        while not trunc:
+            raw = np.array([2.5], np.float32)  # far from the informer: only the reward sees it
+            _, r, _, trunc, info = env.step(raw)
+            assert info["u"] == info["u_ilc"]
+            assert r == pytest.approx(-abs(agents.flow_from_raw(2.5) - info["u_ilc"]))  # Eq. 58
+            rewards.append(r)
+        X, U = env.trajectory()
+        du = U - ctx.model.u_nom
+        pred = ctx.model.x_nom[1:] + ctx.model.predict(du, env.d)  # nominal + Ψ_u δu + Ψ_d d
+        np.testing.assert_allclose(X[1:], pred, rtol=0, atol=1e-9)
+        env.reset()
+    assert env.informer is not None and env.informer.batch == 2
+
+
+def test_fusion_theta_and_applied_input_bounds(ctx):
+    K = 3
+    env = make(ctx, "fusion", seed=3, K=K)
+    rng = np.random.default_rng(0)
+    env.reset(seed=3)
+    us = []
+    for k in range(1, K + 2):
+        trunc = False
+        while not trunc:
+            raw = np.array([rng.choice([-3.0, 3.0, rng.uniform(-3, 3)])], np.float32)
+            *_, trunc, info = env.step(raw)
+            assert env.episode == k
+            expected = agents.theta_weight(info["a"], info["u_ilc"], k, K, 1.1)  # Eq. 44
+            assert info["theta"] == pytest.approx(expected, abs=1e-15)
+            u = info["theta"] * info["u_ilc"] + (1 - info["theta"]) * info["a"]  # Eq. 43
+            assert info["u"] == pytest.approx(min(10.0, max(0.0, u)))
+            assert info["a"] == min(10.0, max(0.0, info["a_raw"]))
+            us.append(info["u"])
+        env.reset()
+    us = np.asarray(us)
+    assert us.min() >= 0.0 and us.max() <= 10.0
+    assert np.any(us == 0.0) and np.any(us == 10.0)  # the bounds were actually reached
+
+
+def test_plant_env_agent_acts_alone_within_bounds(ctx):
+    env = make(ctx, "plant", seed=4)
+    env.reset(seed=4)
+    trunc = False
+    while not trunc:
+        *_, trunc, info = env.step(np.array([-3.0], np.float32))
+        assert info["u"] == 0.0 and info["theta"] == 0.0
+    _, U = env.trajectory()
+    assert np.all(U == 0.0)
+    assert info["episode_metrics"]["theta_mean"] == 0.0
+
+
+def test_same_seed_same_realizations_for_stage5_and_stage6(ctx):
+    fus, pla = make(ctx, "fusion", seed=7), make(ctx, "plant", seed=7)
+    for env in (fus, pla):
+        env.reset(seed=7)
+    for _ in range(2):
+        np.testing.assert_array_equal(fus.d, pla.d)
+        assert fus.noise_rng.bit_generator.state == pla.noise_rng.bit_generator.state
+        for env in (fus, pla):
+            trunc = False
+            while not trunc:
+                *_, trunc, _ = env.step(np.array([0.5], np.float32))
+            env.reset()
+    first7, other = make(ctx, "fusion"), make(ctx, "fusion")
+    first7.reset(seed=7)
+    other.reset(seed=8)
+    assert not np.array_equal(other.d, first7.d)
+
+
+def test_seeded_reset_restarts_the_sequence(ctx):
+    policy = lambda o: np.array([-0.9])  # noqa: E731
+    env = make(ctx, "fusion", seed=0)
+    m1 = envs.run_episode(env, policy, seed=11)
+    d1 = env.d.copy()
+    m1b = envs.run_episode(env, policy)  # episode 2 continues the sequence
+    assert m1b["episode"] == 2 and not np.array_equal(env.d, d1)
+    m1c = envs.run_episode(env, policy, seed=11)  # a seeded reset restarts it
+    assert m1c == m1
+    np.testing.assert_array_equal(env.d, d1)
+    env2 = make(ctx, "fusion", seed=11)  # the constructor seed serves the first reset
+    assert envs.run_episode(env2, policy) == m1
+
+
+def _manual_batch(ctx, controller, d, noise_rng):
+    """Drive the true plant with ``controller`` as the env does (same draws)."""
+    x = ctx.sim.plant.x0.copy()
+    us, z = [], None
+    for t in range(ctx.model.N):
+        u = controller.act(z)
+        us.append(float(u[0]))
+        x = ctx.sim.step(x, u, d[t])
+        z = measure_online(x, ctx.plant, ctx.cfg.disturbance, noise_rng)
+    y = measure_lab(x, ctx.plant, ctx.cfg.disturbance, noise_rng)
+    controller.end_batch(z, y)
+    return np.asarray(us)
+
+
+def _informer(ctx):
+    return HierarchicalILC(ctx.model, ctx.plant, ctx.cfg.ilc, ctx.cfg.disturbance)
+
+
+def test_theta_one_fused_controller_is_the_informer(ctx, agent):
+    seed = 21
+    dist = DisturbanceProcess(ctx.cfg.disturbance, ctx.model.N, 323.0, np.random.default_rng(seed))
+    batches = [dist.next_batch() for _ in range(2)]
+    alone, fused_inf = _informer(ctx), _informer(ctx)
+    fused = agents.FusedController(
+        agent, fused_inf, agents.make_scaler(ctx.cfg), k=1, K=5, theta_override=1.0
+    )
+
+    class Alone:
+        def __init__(self):
+            self.t = 0
+
+        def act(self, z):
+            u = alone.action(self.t, z)
+            self.t += 1
+            return u
+
+        def end_batch(self, z, y):
+            alone.end_batch(z, y)
+
+    for i, d in enumerate(batches):
+        ref = Alone()
+        alone.start_batch()
+        fused.reset()
+        u_ref = _manual_batch(ctx, ref, d, np.random.default_rng([seed, i]))
+        u_fus = _manual_batch(ctx, fused, d, np.random.default_rng([seed, i]))
+        np.testing.assert_array_equal(u_fus, u_ref)
+        np.testing.assert_array_equal(fused_inf.x_post, alone.x_post)
+
+
+def test_fused_controller_equals_training_fusion(ctx, agent):
+    seed, K = 5, 4
+    env = make(ctx, "fusion", seed=seed, K=K)
+    obs, _ = env.reset(seed=seed)
+    u_env, thetas, trunc = [], [], False
+    while not trunc:
+        act, _ = agent.predict(obs, deterministic=True)
+        obs, _, _, trunc, info = env.step(act)
+        u_env.append(info["u"])
+        thetas.append(info["theta"])
+    assert 0.0 < np.mean(thetas) < 1.0  # a real mixture of agent and informer
+    ctrl = agents.FusedController(
+        agent, _informer(ctx), agents.make_scaler(ctx.cfg), k=1, K=K, theta_gain=1.1
+    )
+    ctrl.reset()
+    dist = DisturbanceProcess(
+        ctx.cfg.disturbance, ctx.model.N, 323.0, np.random.default_rng([seed, envs.ONLINE_STREAM])
+    )
+    noise = np.random.default_rng([seed, envs.ONLINE_STREAM, 1, 1])
+    u_ctrl = _manual_batch(ctx, ctrl, dist.next_batch(), noise)
+    np.testing.assert_allclose(u_ctrl, u_env, rtol=0, atol=1e-12)
+    assert len(set(np.round(u_ctrl, 6))) > 5  # a non-trivial input sequence
+
+
+def test_lean_filter_equals_informer_filter(ctx):
+    seed = 31
+    dist = DisturbanceProcess(ctx.cfg.disturbance, ctx.model.N, 323.0, np.random.default_rng(seed))
+    inf = _informer(ctx)
+    kf = agents.BatchKalmanFilter(ctx.model, ctx.plant, ctx.cfg.ilc, ctx.cfg.disturbance)
+    rng = np.random.default_rng(seed + 1)
+    for _ in range(2):
+        d = dist.next_batch()
+        inf.start_batch()
+        kf.start_batch()
+        x, z = ctx.sim.plant.x0.copy(), None
+        for t in range(ctx.model.N):
+            u_prop = inf.action(t, z)
+            if t > 0:
+                kf.update(t, z)
+            np.testing.assert_allclose(kf.estimate(t), inf.estimate(t), rtol=0, atol=1e-9)
+            u = np.clip(u_prop + rng.normal(0, 0.3, 1), 0, 10)  # a foreign input
+            inf.apply(t, u)
+            kf.apply(t, u)
+            x = ctx.sim.step(x, u, d[t])
+            z = measure_online(x, ctx.plant, ctx.cfg.disturbance, rng)
+        y = measure_lab(x, ctx.plant, ctx.cfg.disturbance, rng)
+        inf.end_batch(z, y)
+        kf.end_batch(z, y)
+        np.testing.assert_allclose(kf.x_post, inf.x_post, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(kf.estimate(ctx.model.N), inf.estimate(ctx.model.N), atol=1e-9)
+
+
+def test_lean_controller_matches_sb3_deterministic(ctx, agent):
+    lean = agents.LeanController.from_model(agent, ctx.model, ctx.plant, ctx.cfg)
+    dist = DisturbanceProcess(ctx.cfg.disturbance, ctx.model.N, 323.0, np.random.default_rng(41))
+    for i in range(2):
+        lean.reset()
+        x, z = ctx.sim.plant.x0.copy(), None
+        rng = np.random.default_rng([41, i])
+        d = dist.next_batch()
+        flows = []
+        for t in range(ctx.model.N):
+            u = lean.act(z)
+            raw, _ = agent.predict(lean.last_obs, deterministic=True)
+            sb3_flow = float(np.clip(agents.flow_from_raw(raw[0]), 0.0, 10.0))
+            assert u[0] == pytest.approx(sb3_flow, abs=1e-5)
+            flows.append(u[0])
+            x = ctx.sim.step(x, u, d[t])
+            z = measure_online(x, ctx.plant, ctx.cfg.disturbance, rng)
+        lean.end_batch(z, measure_lab(x, ctx.plant, ctx.cfg.disturbance, rng))
+        assert 0.0 < np.mean(flows) < 10.0
+
+
+def test_evaluation_does_not_change_parameters(ctx, agent):
+    before = agents.policy_state(agent)
+    opt_before = [g["lr"] for g in agent.policy.optimizer.param_groups]
+    for kind in ("fusion", "plant"):
+        envs.run_episode(make(ctx, kind, seed=9), agent)
+    ctrl = agents.FusedController(agent, _informer(ctx), agents.make_scaler(ctx.cfg), k=1, K=2)
+    ctrl.reset()
+    ctrl.act(None)
+    after = agents.policy_state(agent)
+    assert all(th.equal(before[k], after[k]) for k in before)
+    assert opt_before == [g["lr"] for g in agent.policy.optimizer.param_groups]
