@@ -254,7 +254,12 @@ def run_ilc_study(
         if name in ("mse_T", "cost", "CB_final", "T_violations", "fallbacks", "est_rmse_T")
     }
     return StageOutput(
-        tables={"trajectories": traj, "metrics": met, "summary": summary},
+        tables={
+            "trajectories": traj,
+            "metrics": met,
+            "summary": summary,
+            "nominal": rto["trajectory"],
+        },
         metrics=metrics,
         series=series,
         summary={
