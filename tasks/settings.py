@@ -141,6 +141,10 @@ def apply_prefect_env(settings: Settings | None = None) -> Settings:
         The applied settings.
     """
     s = settings or get_settings()
+    try:  # Prefect creates its home without parents; make sure the folder can exist
+        s.prefect_home.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        log.warning("cannot create Prefect home %s: %s", s.prefect_home, err)
     os.environ["PREFECT_HOME"] = str(s.prefect_home)
     os.environ["PREFECT_RESULTS_LOCAL_STORAGE_PATH"] = str(s.prefect_results)
     for name, value in PREFECT_DEFAULTS.items():

@@ -1,0 +1,172 @@
+"""The pipeline flow end to end: under the session Prefect harness, and as two processes."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from flows.cli import build_deployment
+from flows.pipeline import PIPELINE, PipelineError, pipeline, plan
+from ilcirl_core.config import load_config
+from tasks._stage import default_store
+from tasks.settings import Settings, get_settings
+from tasks.store import ArtifactStore
+from tests.conftest import QUICK
+
+ILCIRL = Path(sys.executable).with_name("ilcirl")
+
+
+@pytest.fixture(scope="module")
+def flow_env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Settings]:
+    """A private artifact store and MLflow store for this module's flow runs."""
+    root = tmp_path_factory.mktemp("flow")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("ILCIRL_ARTIFACT_ROOT", str(root / "artifacts"))
+    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/mlflow.db")
+    mp.setenv("ILCIRL_MLFLOW_ARTIFACTS", str(root / "mlruns"))
+    yield get_settings()
+    mp.undo()
+
+
+def _client(settings: Settings):
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(settings.mlflow_tracking_uri)
+    return client, client.get_experiment_by_name(settings.experiment).experiment_id
+
+
+def _children(client, exp_id: str, parent_id: str) -> dict[str, object]:
+    runs = client.search_runs([exp_id], f"tags.`mlflow.parentRunId` = '{parent_id}'")
+    names = [r.info.run_name for r in runs]
+    assert sorted(names) == sorted(set(names)), f"duplicate child runs: {names}"
+    return {r.info.run_name: r for r in runs}
+
+
+def test_plan_only_and_refresh() -> None:
+    names = ["a", "b", "c"]
+    assert plan(names, None, None) == {"a": "run", "b": "run", "c": "run"}
+    assert plan(names, None, "b") == {"a": "run", "b": "refresh", "c": "refresh"}
+    assert plan(names, "b", None) == {"a": "skip", "b": "run", "c": "skip"}
+    assert plan(names, "c", "a") == {"a": "skip", "b": "skip", "c": "refresh"}
+    with pytest.raises(PipelineError, match=r"--only 'x' is not a stage; stages are \['a'"):
+        plan(names, "x", None)
+
+
+@pytest.mark.flow
+@pytest.mark.slow
+def test_pipeline_twice_then_all_cached_and_tracked(
+    prefect_harness: None, flow_env: Settings
+) -> None:
+    cfg = load_config(QUICK)
+    first = pipeline(config_path=str(QUICK))
+    second = pipeline(config_path=str(QUICK))
+    assert [first["stages"][s]["state"] for s in PIPELINE] == ["Computed"] * len(PIPELINE)
+    assert [second["stages"][s]["state"] for s in PIPELINE] == ["Cached"] * len(PIPELINE)
+    assert first["stages"]["ltv"]["key"] == second["stages"]["ltv"]["key"]
+    store = default_store()
+    assert store.root == flow_env.artifact_root
+    for s in PIPELINE:
+        assert store.lookup(s, first["stages"][s]["key"]).status == "hit"
+
+    client, exp_id = _client(flow_env)
+    parents = client.search_runs([exp_id], "tags.kind = 'pipeline'")
+    assert {p.info.run_id for p in parents} == {first["parent_run_id"], second["parent_run_id"]}
+    for result, cache_hit in ((first, "false"), (second, "true")):
+        parent = client.get_run(result["parent_run_id"])
+        assert parent.info.status == "FINISHED"
+        assert parent.data.tags["config_hash"] == cfg.config_hash()
+        assert len(parent.data.tags["git_commit"].split("+")[0]) == 40
+        assert parent.data.tags["prefect_flow_run_id"] not in ("", "none")
+        assert parent.data.params["ilc.batches"] == str(cfg.ilc.batches)
+        children = _children(client, exp_id, result["parent_run_id"])
+        assert set(children) == set(PIPELINE)
+        for s, child in children.items():
+            assert child.data.tags["cache_hit"] == cache_hit
+            assert child.data.tags["artifact_key"] == result["stages"][s]["key"]
+        rto_run, ltv_run = children["rto"], children["ltv"]
+        assert {"objective", "CB_final", "T_max"} <= set(rto_run.data.metrics)
+        assert rto_run.data.params["rto.tol"] == str(cfg.rto.tol)
+        assert "ilc.batches" not in rto_run.data.params  # only the fields the stage reads
+        assert 0 < ltv_run.data.metrics["rel_error_max"] < 1
+    arts = {
+        a.path
+        for a in client.list_artifacts(
+            _children(client, exp_id, first["parent_run_id"])["rto"].info.run_id, "tables"
+        )
+    }
+    assert arts == {"tables/trajectory.parquet", "tables/summary.parquet", "tables/series.parquet"}
+
+
+@pytest.mark.flow
+def test_refresh_and_only(prefect_harness: None, flow_env: Settings) -> None:
+    pipeline(config_path=str(QUICK))  # cached after the test above, computed if run alone
+    refreshed = pipeline(config_path=str(QUICK), refresh="ltv")
+    assert refreshed["stages"]["rto"]["state"] in ("Cached", "FromStore")
+    assert refreshed["stages"]["ltv"]["state"] == "Recomputed"
+    only = pipeline(config_path=str(QUICK), only="ltv")
+    assert only["stages"]["rto"]["state"] == "Skipped"
+    assert only["stages"]["ltv"]["state"] == "Cached"
+    with pytest.raises(PipelineError, match=r"ltv needs the artifacts of \['rto'\]"):
+        pipeline(config_path=str(QUICK), overrides=["rto.tol=1e-7"], only="ltv")
+
+
+@pytest.mark.flow
+def test_scheduled_deployment_has_the_requested_cron(prefect_harness: None) -> None:
+    """Checked on the deployment object, then registered on the harness's temporary Prefect
+    server and read back from its API. Firing on schedule needs `prefect server start` (the
+    scheduler service), which CI does not run."""
+    from prefect import get_client
+
+    dep = build_deployment(QUICK, ["ilc.batches=3"], cron="*/15 * * * *", name="every-15")
+    assert [s.schedule.cron for s in dep.schedules] == ["*/15 * * * *"]
+    assert dep.parameters == {"config_path": str(QUICK), "overrides": ["ilc.batches=3"]}
+    dep_id = dep.apply()
+    with get_client(sync_client=True) as client:
+        stored = client.read_deployment(dep_id)
+    assert stored.name == "every-15"
+    assert [s.schedule.cron for s in stored.schedules] == ["*/15 * * * *"]
+    with pytest.raises(ValueError, match="not a valid cron"):
+        build_deployment(QUICK, cron="every tuesday")
+
+
+@pytest.mark.slow
+def test_two_processes_one_data_folder(tmp_path: Path) -> None:
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_", "MLFLOW_"))
+    }
+    env["ILCIRL_DATA_DIR"] = str(tmp_path / "data")
+    procs = [
+        subprocess.Popen(
+            [str(ILCIRL), "run", "--config", str(QUICK)],
+            cwd=tmp_path,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for _ in range(2)
+    ]
+    outputs = [p.communicate(timeout=600)[0] for p in procs]
+    for p, out in zip(procs, outputs, strict=True):
+        assert p.returncode == 0, out[-3000:]
+    logs = "\n".join(outputs).splitlines()
+    store = ArtifactStore(tmp_path / "data" / "artifacts")
+    for stage in PIPELINE:
+        computed = [ln for ln in logs if f" {stage} [" in ln and "not in store, computing" in ln]
+        assert len(computed) == 1, computed  # one computation per stage across both runs
+        keys = store.keys(stage)
+        assert len(keys) == 1
+        assert store.lookup(stage, keys[0]).status == "hit"  # checksums verify
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{tmp_path}/data/mlflow.db")
+    exp_id = client.get_experiment_by_name("ilcirl").experiment_id
+    parents = client.search_runs([exp_id], "tags.kind = 'pipeline'")
+    assert [p.info.status for p in parents] == ["FINISHED", "FINISHED"]
+    for p in parents:
+        assert set(_children(client, exp_id, p.info.run_id)) == set(PIPELINE)

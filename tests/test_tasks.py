@@ -1,0 +1,204 @@
+"""Each stage task through ``.fn`` against a temporary store (no Prefect server needed)."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from prefect import task
+
+import tasks.ltv as ltv
+import tasks.rto as rto
+from ilcirl_core.config import ExperimentConfig, load_config
+from ilcirl_core.stages import StageOutput
+from tasks._stage import (
+    StageSpec,
+    load_tables,
+    prefect_cache_key,
+    prefect_record_path,
+    stage_key,
+    stage_state,
+    task_options,
+)
+from tasks.store import ArtifactStore, parquet_provenance
+from tasks.tracking import Tracker, TrackingError
+from tests.conftest import QUICK
+
+
+@pytest.fixture(scope="module")
+def cfg() -> ExperimentConfig:
+    return load_config(QUICK)
+
+
+@pytest.fixture(scope="module")
+def seeded_store(tmp_path_factory: pytest.TempPathFactory, cfg: ExperimentConfig) -> Path:
+    """A store holding the quick config's rto artifact, computed once for this module."""
+    root = tmp_path_factory.mktemp("seeded") / "artifacts"
+    mp = pytest.MonkeyPatch()
+    mp.setenv("ILCIRL_ARTIFACT_ROOT", str(root))
+    try:
+        assert rto.run.fn(cfg).name == "Computed"
+    finally:
+        mp.undo()
+    return root
+
+
+@pytest.fixture
+def store(
+    tmp_path: Path, seeded_store: Path, monkeypatch: pytest.MonkeyPatch
+) -> Iterator[ArtifactStore]:
+    """A private copy of the seeded store, made the default store of the tasks."""
+    root = tmp_path / "artifacts"
+    shutil.copytree(seeded_store, root)
+    monkeypatch.setenv("ILCIRL_ARTIFACT_ROOT", str(root))
+    yield ArtifactStore(root)
+
+
+def _rto_manifest(cfg: ExperimentConfig) -> dict:
+    state = rto.run.fn(cfg)
+    assert state.name == "FromStore"
+    return state.result()
+
+
+def test_rto_computes_then_hits_with_identical_manifest(
+    cfg: ExperimentConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("ILCIRL_ARTIFACT_ROOT", str(tmp_path / "fresh"))
+    first = rto.run.fn(cfg)
+    second = rto.run.fn(cfg)
+    assert (first.name, second.name) == ("Computed", "FromStore")
+    m1, m2 = first.result(), second.result()
+    assert m1 == m2
+    assert m1["stage"] == "rto" and m1["upstream"] == {}
+    assert m1["config"] == cfg.section("reactor", "time", "rto")
+    tables = load_tables(m1)
+    assert set(tables) == {"trajectory", "summary"}
+    assert len(tables["trajectory"]) == cfg.time.steps + 1
+    assert tables["summary"]["status"].iloc[0] == m1["summary"]["status"]
+    assert "figures/trajectory.png" in m1["files"]
+
+
+def test_ltv_computes_then_hits_with_identical_manifest(
+    cfg: ExperimentConfig, store: ArtifactStore
+) -> None:
+    up = {"rto": _rto_manifest(cfg)}
+    first, second = ltv.run.fn(cfg, up), ltv.run.fn(cfg, up)
+    assert (first.name, second.name) == ("Computed", "FromStore")
+    m = first.result()
+    assert m == second.result()
+    assert m["upstream"] == {"rto": up["rto"]["key"]}
+    tables = load_tables(m)
+    assert set(tables) == {"matrices", "lifted", "validation"}
+    assert m["files"]["validation.parquet"]["rows"] == 4  # C_A, C_B, T, T_J
+    prov = parquet_provenance(store.path("ltv", m["key"]) / "lifted.parquet")
+    assert prov["config"] == cfg.section(*ltv.SPEC.reads)
+    assert prov["upstream"] == {"rto": up["rto"]["key"]}
+
+
+@pytest.mark.parametrize(
+    ("spec", "read", "unread"),
+    [
+        (rto.SPEC, "rto.tol=1e-7", "ltv.sigma_u=0.2"),
+        (rto.SPEC, "reactor.kinetics_scale=1.1", "seed=3"),
+        (ltv.SPEC, "ltv.sigma_u=0.2", "ilc.batches=20"),
+        (ltv.SPEC, "seed=3", "ppo.n_epochs=3"),
+    ],
+)
+def test_key_follows_read_fields_only(
+    cfg: ExperimentConfig, spec: StageSpec, read: str, unread: str
+) -> None:
+    up = {u: "0" * 64 for u in spec.upstream}
+    base = stage_key(spec, cfg, up)
+    assert stage_key(spec, load_config(QUICK, [read]), up) != base
+    assert stage_key(spec, load_config(QUICK, [unread]), up) == base
+
+
+def test_upstream_key_enters_downstream_key(cfg: ExperimentConfig) -> None:
+    assert stage_key(ltv.SPEC, cfg, {"rto": "0" * 64}) != stage_key(
+        ltv.SPEC, cfg, {"rto": "1" * 64}
+    )
+    with pytest.raises(ValueError, match=r"needs upstream keys for \['rto'\]"):
+        stage_key(ltv.SPEC, cfg, {})
+
+
+def test_unread_field_change_is_a_cache_hit_read_field_change_computes(
+    cfg: ExperimentConfig, store: ArtifactStore
+) -> None:
+    up = {"rto": _rto_manifest(cfg)}
+    base = ltv.run.fn(cfg, up).result()
+    unread = ltv.run.fn(load_config(QUICK, ["ilc.batches=20"]), up)
+    assert unread.name == "FromStore" and unread.result() == base
+    changed = ltv.run.fn(load_config(QUICK, ["ltv.validation_batches=2"]), up)
+    assert changed.name == "Computed"
+    assert changed.result()["key"] != base["key"]
+    assert sorted(store.keys("ltv")) == sorted([base["key"], changed.result()["key"]])
+
+
+def test_truncated_parquet_is_detected_and_recomputed(
+    cfg: ExperimentConfig, store: ArtifactStore, caplog: pytest.LogCaptureFixture
+) -> None:
+    up = {"rto": _rto_manifest(cfg)}
+    m = ltv.run.fn(cfg, up).result()
+    target = store.path("ltv", m["key"]) / "lifted.parquet"
+    good = target.read_bytes()
+    target.write_bytes(good[: len(good) // 3])
+    assert store.lookup("ltv", m["key"]).status == "corrupt"
+    with caplog.at_level("WARNING", logger="ilcirl"):
+        again = ltv.run.fn(cfg, up)
+    assert again.name == "Recomputed"
+    assert "corrupt" in caplog.text and "lifted.parquet" in caplog.text
+    assert store.lookup("ltv", m["key"]).status == "hit"
+    assert target.read_bytes() == good  # deterministic stage: same bytes again
+    pd.testing.assert_frame_equal(load_tables(again.result())["lifted"], load_tables(m)["lifted"])
+
+
+def test_refresh_recomputes_a_valid_artifact(cfg: ExperimentConfig, store: ArtifactStore) -> None:
+    up = {"rto": _rto_manifest(cfg)}
+    ltv.run.fn(cfg, up)
+    assert ltv.run.fn(cfg, up, refresh=True).name == "Recomputed"
+
+
+def test_prefect_record_is_dropped_when_the_artifact_is_not_valid(
+    cfg: ExperimentConfig, store: ArtifactStore
+) -> None:
+    manifest = _rto_manifest(cfg)
+    key_fn = prefect_cache_key(rto.SPEC)
+    record = prefect_record_path(rto.SPEC, manifest["key"])
+    record.parent.mkdir(parents=True, exist_ok=True)
+    record.write_text('{"result": "{}", "metadata": {}}')  # a record that disagrees
+    assert key_fn(None, {"cfg": cfg}) == f"rto-{manifest['key']}"
+    assert not record.exists()
+
+
+def _boom(cfg: ExperimentConfig, upstream: object, progress: object) -> StageOutput:
+    raise RuntimeError("solver exploded")
+
+
+BOOM = StageSpec(name="boom", version=1, reads=("rto",), compute=_boom)
+
+
+@task(**task_options(BOOM))
+def boom_task(cfg: ExperimentConfig, upstream: dict | None = None):
+    return stage_state(BOOM, cfg, upstream)
+
+
+def test_failing_stage_leaves_no_artifact_folder(
+    cfg: ExperimentConfig, store: ArtifactStore
+) -> None:
+    with pytest.raises(RuntimeError, match="solver exploded"):
+        boom_task.fn(cfg)
+    key = stage_key(BOOM, cfg, {})
+    assert not store.path("boom", key).exists()
+    leftovers = [p.name for p in (store.root / "boom").iterdir() if not p.name.endswith(".lock")]
+    assert leftovers == []
+
+
+def test_unreachable_tracking_server_fails_fast_with_the_uri(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")  # discard port: refused
+    with pytest.raises(TrackingError, match=r"http://127\.0\.0\.1:9.*cannot be reached"):
+        Tracker().check(timeout_s=2)
