@@ -30,6 +30,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
 
 from ilcirl_core import agents
 from ilcirl_core.config import ExperimentConfig
@@ -370,8 +371,6 @@ def run_episode(
     seed
         Passed to ``env.reset`` (restarts the experiment sequence when given).
     """
-    from stable_baselines3.common.base_class import BaseAlgorithm
-
     obs, _ = env.reset(seed=seed)
     done = False
     metrics: dict[str, float] = {}

@@ -21,6 +21,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 import pandas as pd
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
 from ilcirl_core import agents, envs, stages
@@ -162,7 +163,7 @@ def evaluate_imitation(
     for _ in range(episodes):
         done = False
         while not done:
-            if isinstance(policy, agents.PPO):
+            if isinstance(policy, BaseAlgorithm):
                 act, _ = policy.predict(obs, deterministic=True)
             else:
                 act = np.asarray(policy(obs), np.float32).reshape(1)
