@@ -252,13 +252,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_ui(args: argparse.Namespace) -> int:
-    """``ilcirl ui``: ``mlflow ui`` on the embedded store, bound to 127.0.0.1."""
+def ui_command(port: int = 5000) -> list[str]:
+    """The ``mlflow ui`` command line for the embedded store, bound to 127.0.0.1."""
     s = get_settings()
-    if s.mlflow_tracking_uri.startswith(("http://", "https://")):
-        print(f"MLflow is a server here: open {s.mlflow_tracking_uri}")
-        return 0
-    cmd = [
+    return [
         sys.executable,
         "-m",
         "mlflow",
@@ -270,10 +267,18 @@ def cmd_ui(args: argparse.Namespace) -> int:
         "--host",
         "127.0.0.1",
         "--port",
-        str(args.port),
+        str(port),
     ]
-    print(f"MLflow UI on http://127.0.0.1:{args.port} for {s.mlflow_tracking_uri} (Ctrl-C stops)")
-    return subprocess.call(cmd)
+
+
+def cmd_ui(args: argparse.Namespace) -> int:
+    """``ilcirl ui``: ``mlflow ui`` on the embedded store, bound to 127.0.0.1."""
+    uri = get_settings().mlflow_tracking_uri
+    if uri.startswith(("http://", "https://")):
+        print(f"MLflow is a server here: open {uri}")
+        return 0
+    print(f"MLflow UI on http://127.0.0.1:{args.port} for {uri} (Ctrl-C stops)")
+    return subprocess.call(ui_command(args.port))
 
 
 COMMANDS = {"run": cmd_run, "status": cmd_status, "serve": cmd_serve, "ui": cmd_ui}
