@@ -25,7 +25,6 @@ reactor:            # Table 1, Eqs. 46-55
   T_min: 298.0      # K, Eq. 55
   T_max: 378.0      # K, Eq. 55
   second_reaction_heat: as_printed   # Eq. 50's sign (docs/decisions.md)
-  kinetics_scale: 1.0                # plant = model
 time:
   horizon_h: 1.0    # T_f = 1 h
   steps: 40         # 40 steps of 1.5 min
@@ -51,6 +50,7 @@ disturbance:        # Section 4.2, Eqs. 8-9
   random_walk: true
   random_walk_bound: null
   random_walk_shape: per_step
+  kinetics_scale: 1.0  # true plant's k1, k2 multiplier (1: no model mismatch)
 ilc:
   batches: 60
   mode: both

@@ -66,9 +66,6 @@ class ReactorConfig(_Frozen):
             "enthalpies suggest); see docs/decisions.md"
         ),
     )
-    kinetics_scale: float = Field(
-        1.0, gt=0.5, lt=1.5, description="plant-only multiplier on k1, k2 (model mismatch)"
-    )
 
     @model_validator(mode="after")
     def _bounds_ordered(self) -> ReactorConfig:
@@ -125,6 +122,15 @@ class DisturbanceConfig(_Frozen):
     )
     random_walk_shape: Literal["per_step", "per_batch"] = Field(
         "per_step", description="w white over t (paper) or one value per batch"
+    )
+    kinetics_scale: float = Field(
+        1.0,
+        gt=0.5,
+        lt=1.5,
+        description=(
+            "multiplier on the true plant's k1, k2 (model mismatch: the RTO and LTV model "
+            "keep the nominal kinetics)"
+        ),
     )
 
     def variance(self, name: Literal["v", "w", "m", "n"]) -> float:

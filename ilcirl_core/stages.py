@@ -73,8 +73,8 @@ def model_plant(cfg: ExperimentConfig) -> BatchPlant:
 
 
 def true_plant(cfg: ExperimentConfig) -> BatchPlant:
-    """The plant the informer and agents act on (kinetics scaled by ``kinetics_scale``)."""
-    return make_batch_reactor(cfg)
+    """The plant the informer and agents act on (``disturbance.kinetics_scale`` mismatch)."""
+    return make_batch_reactor(cfg, kinetics_scale=cfg.disturbance.kinetics_scale)
 
 
 def make_simulator(cfg: ExperimentConfig, plant: BatchPlant) -> Simulator:

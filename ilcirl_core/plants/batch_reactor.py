@@ -37,7 +37,7 @@ def reactor_rhs(p: ReactorConfig, *, kinetics_scale: float | None = None) -> ca.
     p
         Reactor constants (Table 1).
     kinetics_scale
-        Multiplier on ``k1`` and ``k2``; defaults to ``p.kinetics_scale``. The controller's
+        Multiplier on ``k1`` and ``k2`` (default 1). The controller's
         model always uses 1; a plant with another value has a kinetic model mismatch.
 
     Returns
@@ -45,7 +45,7 @@ def reactor_rhs(p: ReactorConfig, *, kinetics_scale: float | None = None) -> ca.
     casadi.Function
         ``f(x[4], u[1], d[1]) -> xdot[4]``.
     """
-    scale = p.kinetics_scale if kinetics_scale is None else kinetics_scale
+    scale = 1.0 if kinetics_scale is None else kinetics_scale
     x = ca.SX.sym("x", 4)
     u = ca.SX.sym("u", 1)
     d = ca.SX.sym("d", 1)
