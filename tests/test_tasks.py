@@ -102,7 +102,8 @@ def test_ltv_computes_then_hits_with_identical_manifest(
     ("spec", "read", "unread"),
     [
         (rto.SPEC, "rto.tol=1e-7", "ltv.sigma_u=0.2"),
-        (rto.SPEC, "reactor.kinetics_scale=1.1", "seed=3"),
+        (rto.SPEC, "reactor.V=1100", "seed=3"),
+        (rto.SPEC, "time.rk4_substeps=10", "disturbance.kinetics_scale=1.1"),
         (ltv.SPEC, "ltv.sigma_u=0.2", "ilc.batches=20"),
         (ltv.SPEC, "seed=3", "ppo.n_epochs=3"),
     ],
