@@ -210,6 +210,7 @@ class _BatchEnv(gym.Env[np.ndarray, np.ndarray]):
         if truncated:
             metrics = self.episode_metrics()
             info["episode_metrics"] = metrics
+            info["episode_trajectory"] = self.episode_trajectory()
             self.episode_log.append(metrics)
         return obs, float(reward), False, truncated, info
 
@@ -235,6 +236,16 @@ class _BatchEnv(gym.Env[np.ndarray, np.ndarray]):
             "return": float(np.sum(ep.rewards)),
             "fallbacks": float(self.informer.fallbacks),
         }
+
+    def episode_trajectory(self) -> dict[str, FloatArray]:
+        """Per-step record of the current episode: true states, ``u``, ``u_ILC``, ``a``, θ."""
+        assert self._ep is not None
+        ep = self._ep
+        X = np.asarray(ep.x)
+        out = {name: X[:, j] for j, name in enumerate(self.model_plant.state_names)}
+        for key in ("u", "u_ilc", "a", "theta"):
+            out[key] = np.append(np.asarray(getattr(ep, key), float), np.nan)
+        return out
 
     def trajectory(self) -> tuple[FloatArray, FloatArray]:
         """True states ``x(0..t)`` ``(t+1, n_x)`` and applied inputs ``(t, n_u)`` so far."""

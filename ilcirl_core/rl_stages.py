@@ -94,6 +94,8 @@ class EpisodeCollector(BaseCallback):
         self.offset = offset
         self.grand_total = total if grand_total is None else grand_total
         self.rows: list[dict[str, float]] = []
+        #: per-episode step records (``envs._BatchEnv.episode_trajectory``)
+        self.trajectories: list[dict[str, np.ndarray]] = []
         self.t0 = time.perf_counter()
 
     def _on_step(self) -> bool:
@@ -102,6 +104,8 @@ class EpisodeCollector(BaseCallback):
                 row = dict(info["episode_metrics"])
                 row["wall_s"] = time.perf_counter() - self.t0
                 self.rows.append(row)
+                if "episode_trajectory" in info:
+                    self.trajectories.append(info["episode_trajectory"])
                 if self.progress is not None:
                     self.progress(self.offset + len(self.rows), self.grand_total)
         return len(self.rows) < self.total
@@ -114,11 +118,42 @@ def train_episodes(
     progress: Progress | None = None,
     offset: int = 0,
     grand_total: int | None = None,
+    trajectories: list[dict[str, np.ndarray]] | None = None,
 ) -> list[dict[str, float]]:
-    """Train ``agent`` on its env for exactly ``episodes`` episodes; per-episode metrics."""
+    """Train ``agent`` on its env for exactly ``episodes`` episodes; per-episode metrics.
+
+    If ``trajectories`` is given, each episode's step record is appended to it.
+    """
     cb = EpisodeCollector(episodes, progress, offset, grand_total)
     agent.learn(total_timesteps=episodes * steps + agent.n_steps, callback=cb)
+    if trajectories is not None:
+        trajectories.extend(cb.trajectories)
     return cb.rows
+
+
+def trajectory_table(
+    trajectories: list[dict[str, np.ndarray]], method: str, seed: int, dt_h: float
+) -> pd.DataFrame:
+    """Wide per-step table ``method, seed, episode, step, t, states, u, u_ilc, a, theta``.
+
+    Episodes are numbered from 1 in the order given; ``t`` is in hours.
+    """
+    parts = []
+    for i, tr in enumerate(trajectories, start=1):
+        n = len(next(iter(tr.values())))
+        df = pd.DataFrame(
+            {
+                "method": method,
+                "seed": np.int64(seed),
+                "episode": np.int64(i),
+                "step": np.arange(n, dtype=np.int32),
+                "t": np.arange(n) * dt_h,
+            }
+        )
+        for key, val in tr.items():
+            df[key] = np.asarray(val, float)
+        parts.append(df)
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
 
 
 def _context(
@@ -260,7 +295,8 @@ def run_pretrain(
     ppo = agents.make_ppo(cfg, env, seed)
     init_eval = evaluate_imitation(cfg, plant, model, ppo, pc.eval_episodes)
     t0 = time.perf_counter()
-    rows = train_episodes(ppo, pc.episodes, model.N, progress, 0, total)
+    ptraj: list[dict[str, np.ndarray]] = []
+    rows = train_episodes(ppo, pc.episodes, model.N, progress, 0, total, trajectories=ptraj)
     ppo_time = time.perf_counter() - t0
     ppo_curve = pd.DataFrame(rows)
     ppo_eval = evaluate_imitation(cfg, plant, model, ppo, pc.eval_episodes)
@@ -327,7 +363,12 @@ def run_pretrain(
         "bc_wall_s": bc_time,
     }
     return StageOutput(
-        tables={"ppo_curve": ppo_curve, "bc_curve": bc_curve, "comparison": comparison},
+        tables={
+            "ppo_curve": ppo_curve,
+            "bc_curve": bc_curve,
+            "comparison": comparison,
+            "trajectories": trajectory_table(ptraj, "ppo_pretrain", seed, cfg.dt_h),
+        },
         metrics=metrics,
         series=series,
         blobs=blobs,
@@ -371,6 +412,7 @@ def run_online(
     pre = agents.load_agent(pretrain_blobs["agent.zip"])
     K, grand = o.episodes, o.episodes * len(o.seeds)
     tables: list[pd.DataFrame] = []
+    traj_tables: list[pd.DataFrame] = []
     blobs: dict[str, bytes] = {}
     times: dict[str, float] = {}
     for i, s in enumerate(o.seeds):
@@ -379,17 +421,22 @@ def run_online(
         agent.policy.load_state_dict(pre.policy.state_dict())
         agents.set_log_std(agent, o.log_std_init)
         t0 = time.perf_counter()
-        rows = train_episodes(agent, K, model.N, progress, i * K, grand)
+        trajs: list[dict[str, np.ndarray]] = []
+        rows = train_episodes(agent, K, model.N, progress, i * K, grand, trajectories=trajs)
         times[f"wall_s_seed{s}"] = time.perf_counter() - t0
         tables.append(_episodes_table(rows, "ilcirl", s))
+        traj_tables.append(trajectory_table(trajs, "ilcirl", s, cfg.dt_h))
         blobs[f"agent_seed{s}.zip"] = agents.save_agent(agent)
     blobs["agent.zip"] = blobs[f"agent_seed{o.seeds[0]}.zip"]
     episodes = pd.concat(tables, ignore_index=True)
-    return _episode_output(episodes, blobs, times)
+    return _episode_output(episodes, blobs, times, pd.concat(traj_tables, ignore_index=True))
 
 
 def _episode_output(
-    episodes: pd.DataFrame, blobs: dict[str, bytes], times: dict[str, float]
+    episodes: pd.DataFrame,
+    blobs: dict[str, bytes],
+    times: dict[str, float],
+    trajectories: pd.DataFrame | None = None,
 ) -> StageOutput:
     comp = window_stats(episodes, ["method"])
     parts = []
@@ -400,7 +447,8 @@ def _episode_output(
     for _, r in comp[comp["metric"].isin(["mse_T", "theta_mean"])].iterrows():
         metrics[f"{r['method']}_{r['metric']}_{r['window']}"] = float(r["mean"])
     return StageOutput(
-        tables={"episodes": episodes, "comparison": comp},
+        tables={"episodes": episodes, "comparison": comp}
+        | ({} if trajectories is None else {"trajectories": trajectories}),
         metrics=metrics,
         series=pd.concat(parts, ignore_index=True),
         blobs=blobs,
@@ -452,6 +500,7 @@ def run_baseline(
     plant, model, sim = _context(cfg, rto, ltv)
     K, grand = o.episodes, 2 * o.episodes * len(o.seeds)
     tables: list[pd.DataFrame] = []
+    traj_tables: list[pd.DataFrame] = []
     blobs: dict[str, bytes] = {}
     times: dict[str, float] = {}
     done = 0
@@ -459,8 +508,10 @@ def run_baseline(
         env = envs.PlantEnv(cfg, model, plant, sim, seed=s)
         agent = agents.make_ppo(cfg, env, s, log_std_init=o.log_std_init)
         t0 = time.perf_counter()
-        rows = train_episodes(agent, K, model.N, progress, done, grand)
+        trajs: list[dict[str, np.ndarray]] = []
+        rows = train_episodes(agent, K, model.N, progress, done, grand, trajectories=trajs)
         times[f"ppo_wall_s_seed{s}"] = time.perf_counter() - t0
+        traj_tables.append(trajectory_table(trajs, "ppo", s, cfg.dt_h))
         done += K
         tables.append(_episodes_table(rows, "ppo", s))
         blobs[f"agent_seed{s}.zip"] = agents.save_agent(agent)
@@ -475,4 +526,4 @@ def run_baseline(
     if online_tables is not None:
         tables.insert(0, online_tables["episodes"])
     episodes = pd.concat(tables, ignore_index=True)
-    return _episode_output(episodes, blobs, times)
+    return _episode_output(episodes, blobs, times, pd.concat(traj_tables, ignore_index=True))
