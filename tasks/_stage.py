@@ -91,9 +91,9 @@ def _logger() -> logging.Logger | logging.LoggerAdapter[logging.Logger]:
     return logging.getLogger("ilcirl.stage")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class StageSpec:
-    """Everything the pipeline needs to know about one stage.
+    """Everything the pipeline needs to know about one stage (keyword-only fields).
 
     Attributes
     ----------
@@ -105,10 +105,10 @@ class StageSpec:
     reads
         Top-level config fields the stage reads (``ilcirl_core.stages.STAGE_READS``). Only
         these key the artifact: changing any other field does not recompute the stage.
-    compute
-        ``compute(cfg, upstream_tables, progress) -> StageOutput``, the pure core call.
     upstream
         Names of the stages whose artifacts it consumes; their keys enter its key.
+    compute
+        ``compute(cfg, upstream_tables, progress) -> StageOutput``, the pure core call.
     figures
         Optional ``figures(output) -> {name: Figure}``; stored as PNG with the artifact.
     description
@@ -118,8 +118,8 @@ class StageSpec:
     name: str
     version: int
     reads: tuple[str, ...]
-    compute: Compute
     upstream: tuple[str, ...] = ()
+    compute: Compute
     figures: Figures | None = None
     description: str = ""
 
