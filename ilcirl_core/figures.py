@@ -173,3 +173,165 @@ def ilc_study_figures(
         ylabel="cost",
     )
     return figs
+
+
+def _nominal(tables: dict[str, pd.DataFrame], var: str) -> np.ndarray | None:
+    nominal = tables.get("nominal")
+    return None if nominal is None or var not in nominal else nominal[var].to_numpy()
+
+
+def pretrain_figures(tables: dict[str, pd.DataFrame]) -> dict[str, Figure]:
+    """Figs. 9-10 (T and the agent's action during Algorithm 1) and the imitation curves."""
+    figs: dict[str, Figure] = {}
+    traj = tables.get("trajectories")
+    if traj is not None and len(traj):
+        figs["pretrain_T_3d"] = trajectory_3d(
+            traj,
+            "T",
+            episode_col="episode",
+            reference=_nominal(tables, "T"),
+            title="offline pretraining (Algorithm 1): T over episodes",
+        )
+        figs["pretrain_action_3d"] = trajectory_3d(
+            traj,
+            "a",
+            episode_col="episode",
+            reference=_nominal(tables, "F"),
+            title="offline pretraining: agent action over episodes (reference: nominal flow)",
+        )
+    curve = tables.get("ppo_curve")
+    if curve is not None and "imitation_mean" in curve:
+        fig = Figure(figsize=(7.0, 4.2), layout="constrained")
+        ax = fig.add_subplot()
+        ax.plot(np.arange(1, len(curve) + 1), curve["imitation_mean"], label="PPO (Algorithm 1)")
+        bc = tables.get("bc_curve")
+        if bc is not None and "rmse_flow" in bc:
+            ax.axhline(
+                float(bc["rmse_flow"].iloc[-1]),
+                color="C1",
+                ls="--",
+                label="behaviour cloning (final RMSE)",
+            )
+        ax.set_xlabel("episode")
+        ax.set_ylabel("mean |a − u_ILC| (L/s)")
+        ax.set_yscale("log")
+        ax.set_title("imitation error during pretraining")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        figs["pretrain_imitation"] = fig
+    return figs
+
+
+def online_figures(
+    tables: dict[str, pd.DataFrame], *, T_bounds: Sequence[float] = (298, 378)
+) -> dict[str, Figure]:
+    """Figs. 11-13 (θ, the action and T during online fusion training)."""
+    figs: dict[str, Figure] = {}
+    traj = tables.get("trajectories")
+    if traj is None or not len(traj):
+        return figs
+    first = traj[traj["seed"] == traj["seed"].min()]
+    figs["online_theta_3d"] = trajectory_3d(
+        first, "theta", episode_col="episode", title="online IL-CIRL: fusion weight θ (Eq. 44)"
+    )
+    figs["online_action_3d"] = trajectory_3d(
+        first,
+        "u",
+        episode_col="episode",
+        reference=_nominal(tables, "F"),
+        title="online IL-CIRL: applied flow u (Eq. 43)",
+    )
+    figs["online_T_3d"] = trajectory_3d(
+        first,
+        "T",
+        episode_col="episode",
+        reference=_nominal(tables, "T"),
+        bounds=T_bounds,
+        title="online IL-CIRL: reactor temperature T",
+    )
+    return figs
+
+
+def baseline_figures(
+    tables: dict[str, pd.DataFrame], *, T_bounds: Sequence[float] = (298, 378)
+) -> dict[str, Figure]:
+    """Figs. 14-15 (the action and T of plain PPO)."""
+    figs: dict[str, Figure] = {}
+    traj = tables.get("trajectories")
+    if traj is None or not len(traj):
+        return figs
+    first = traj[(traj["seed"] == traj["seed"].min()) & (traj["method"] == "ppo")]
+    figs["ppo_action_3d"] = trajectory_3d(
+        first,
+        "u",
+        episode_col="episode",
+        reference=_nominal(tables, "F"),
+        title="plain PPO: applied flow over episodes",
+    )
+    figs["ppo_T_3d"] = trajectory_3d(
+        first,
+        "T",
+        episode_col="episode",
+        reference=_nominal(tables, "T"),
+        bounds=T_bounds,
+        title="plain PPO: reactor temperature T",
+    )
+    return figs
+
+
+def comparison_figures(
+    episodes: pd.DataFrame, evaluation: pd.DataFrame | None = None
+) -> dict[str, Figure]:
+    """Fig. 16 (MSE of T: IL-CIRL vs PPO vs informer alone) and θ per episode.
+
+    ``episodes`` is long-by-method (``method, seed, episode, mse_T, theta_mean, …``); lines
+    are medians over seeds with interquartile bands.
+    """
+    long = episodes.melt(
+        id_vars=["method", "seed", "episode"],
+        value_vars=[c for c in ("mse_T", "mse_state", "theta_mean", "violations") if c in episodes],
+        var_name="metric",
+        value_name="value",
+    )
+    figs = {
+        "mse_T_comparison": metric_curves(
+            long,
+            "mse_T",
+            x="episode",
+            group="method",
+            title="MSE of T against the reference (Fig. 16), median and IQR over seeds",
+            ylabel="MSE of T (K²)",
+        ),
+        "theta_per_episode": metric_curves(
+            long[long["method"] == "ilcirl"],
+            "theta_mean",
+            x="episode",
+            group="method",
+            logy=False,
+            title="mean fusion weight θ per episode",
+            ylabel="θ",
+        ),
+    }
+    if evaluation is not None and len(evaluation):
+        ev = evaluation.rename(columns={"train_episode": "episode"})
+        if "mode" in ev and "mse_T" in ev:
+            ev_long = ev.melt(
+                id_vars=[c for c in ("method", "seed", "episode", "mode") if c in ev],
+                value_vars=["mse_T"],
+                var_name="metric",
+                value_name="value",
+            )
+            ev_long["group"] = (
+                ev_long.get("method", "") + "/" + ev_long["mode"]
+                if "method" in ev_long
+                else ev_long["mode"]
+            )
+            figs["evaluation_mse_T"] = metric_curves(
+                ev_long,
+                "mse_T",
+                x="episode",
+                group="group",
+                title="deterministic evaluation episodes: MSE of T",
+                ylabel="MSE of T (K²)",
+            )
+    return figs
