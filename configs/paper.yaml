@@ -88,3 +88,5 @@ online:             # Algorithm 2
   baseline_tracking_weight: 1.0
   seeds: [0]
   reward_signal: estimate   # T in Table 3: Kalman estimate (Eq. 45)
+  eval_every: 100      # deterministic evaluation episodes every 100 training episodes (+ start, end)
+  eval_episodes: 5     # held-out batches per evaluation and mode (agent alone, fused, informer alone)

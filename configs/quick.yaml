@@ -11,6 +11,8 @@ pretrain:
   bc_epochs: 100
 online:
   episodes: 6
+  eval_every: 3       # evaluations at 0, 3, 6
+  eval_episodes: 2
 ppo:
   n_steps: 120
   batch_size: 40

@@ -207,6 +207,17 @@ class OnlineConfig(_Frozen):
         "estimate",
         description="T in Table 3: Kalman estimate (Eq. 45's x_hat), noisy measurement or true",
     )
+    eval_every: int = Field(
+        100,
+        ge=1,
+        description=(
+            "deterministic evaluation every this many training episodes (also before the "
+            "first and after the last); issue 7.1"
+        ),
+    )
+    eval_episodes: int = Field(
+        5, ge=1, le=1000, description="held-out batches per evaluation and mode"
+    )
 
 
 class ExperimentConfig(_Frozen):

@@ -45,6 +45,10 @@ PRETRAIN_STREAM = 4
 ONLINE_STREAM = 5
 #: held-out realizations for evaluating imitation after pretraining
 PRETRAIN_EVAL_STREAM = 6
+#: held-out realizations of the deterministic evaluation episodes of stages 5 and 6
+ONLINE_EVAL_STREAM = 7
+#: held-out realizations of the final agent-vs-informer comparison (never used for a choice)
+ONLINE_TEST_STREAM = 8
 
 #: keys of the per-episode metrics (``info["episode_metrics"]`` at the end of an episode)
 EPISODE_METRICS: tuple[str, ...] = (
@@ -323,6 +327,9 @@ class OnlineFusionEnv(_NonlinearPlantEnv):
         Total episodes of Eq. 44 (``cfg.online.episodes`` if omitted).
     theta_override
         Fixed θ instead of Eq. 44 (1: informer alone, 0: agent alone).
+    theta_episode
+        Episode index ``k`` used in Eq. 44 instead of the env's own episode counter
+        (evaluation of the fusion as it stands after ``k`` training episodes).
     """
 
     def __init__(
@@ -336,17 +343,25 @@ class OnlineFusionEnv(_NonlinearPlantEnv):
         stream: int | None = None,
         K: int | None = None,
         theta_override: float | None = None,
+        theta_episode: int | None = None,
     ) -> None:
         super().__init__(cfg, model, model_plant, sim, seed=seed, stream=stream)
         self.K = cfg.online.episodes if K is None else int(K)
         self.theta_override = theta_override
+        self.theta_episode = theta_episode
 
     def _decide(self, a_raw_flow: float, a: float, u_ilc: float) -> tuple[float, float]:
         o = self.cfg.online
         theta = (
             self.theta_override
             if self.theta_override is not None
-            else agents.theta_weight(a, u_ilc, self.episode, self.K, o.theta_gain)  # Eq. 44
+            else agents.theta_weight(
+                a,
+                u_ilc,
+                self.episode if self.theta_episode is None else self.theta_episode,
+                self.K,
+                o.theta_gain,
+            )  # Eq. 44
         )
         return agents.fuse(a, u_ilc, theta, self.u_lb, self.u_ub), float(theta)  # Eq. 43
 

@@ -79,6 +79,9 @@ class EpisodeCollector(BaseCallback):
         Optional ``(done, total)`` callback.
     offset, grand_total
         Added to ``done`` / used as ``total`` in the progress calls (several runs per stage).
+    on_episode
+        Called with the number of finished episodes after each one (e.g. to run evaluation
+        episodes between training episodes). Its wall time is excluded from ``wall_s``.
     """
 
     def __init__(
@@ -87,27 +90,34 @@ class EpisodeCollector(BaseCallback):
         progress: Progress | None = None,
         offset: int = 0,
         grand_total: int | None = None,
+        on_episode: Callable[[int], None] | None = None,
     ) -> None:
         super().__init__(verbose=0)
         self.total = total
         self.progress = progress
         self.offset = offset
         self.grand_total = total if grand_total is None else grand_total
+        self.on_episode = on_episode
         self.rows: list[dict[str, float]] = []
         #: per-episode step records (``envs._BatchEnv.episode_trajectory``)
         self.trajectories: list[dict[str, np.ndarray]] = []
         self.t0 = time.perf_counter()
+        self.paused_s = 0.0  # wall time spent in ``on_episode``
 
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
             if "episode_metrics" in info and len(self.rows) < self.total:
                 row = dict(info["episode_metrics"])
-                row["wall_s"] = time.perf_counter() - self.t0
+                row["wall_s"] = time.perf_counter() - self.t0 - self.paused_s
                 self.rows.append(row)
                 if "episode_trajectory" in info:
                     self.trajectories.append(info["episode_trajectory"])
                 if self.progress is not None:
                     self.progress(self.offset + len(self.rows), self.grand_total)
+                if self.on_episode is not None:
+                    t0 = time.perf_counter()
+                    self.on_episode(len(self.rows))
+                    self.paused_s += time.perf_counter() - t0
         return len(self.rows) < self.total
 
 
@@ -119,12 +129,15 @@ def train_episodes(
     offset: int = 0,
     grand_total: int | None = None,
     trajectories: list[dict[str, np.ndarray]] | None = None,
+    on_episode: Callable[[int], None] | None = None,
 ) -> list[dict[str, float]]:
     """Train ``agent`` on its env for exactly ``episodes`` episodes; per-episode metrics.
 
     If ``trajectories`` is given, each episode's step record is appended to it.
+    ``on_episode(n)`` runs after the ``n``-th finished episode, inside the rollout (see
+    :class:`EpisodeCollector`); it must not touch the agent's training state.
     """
-    cb = EpisodeCollector(episodes, progress, offset, grand_total)
+    cb = EpisodeCollector(episodes, progress, offset, grand_total, on_episode)
     agent.learn(total_timesteps=episodes * steps + agent.n_steps, callback=cb)
     if trajectories is not None:
         trajectories.extend(cb.trajectories)
@@ -261,6 +274,250 @@ def window_stats(episodes: pd.DataFrame, by: list[str]) -> pd.DataFrame:
                     }
                 )
     return pd.DataFrame(rows)
+
+
+# ------------------------------------------------------------------ evaluation episodes
+#: modes of the deterministic evaluation episodes (issue 7.1)
+EVAL_MODES: tuple[str, ...] = ("agent_alone", "fused", "informer_alone")
+#: per-episode metrics kept in the evaluation tables (see :data:`envs.EPISODE_METRICS`)
+EVAL_METRICS: tuple[str, ...] = (
+    "mse_T",
+    "mse_state",
+    "CB_final",
+    "econ_cost",
+    "violations",
+    "fallbacks",
+    "theta_mean",
+    "imitation_mean",
+)
+#: evaluation metrics logged as MLflow series (``eval/<method>/<mode>/seed<s>/<metric>``)
+EVAL_SERIES_METRICS: tuple[str, ...] = (
+    "mse_T",
+    "CB_final",
+    "econ_cost",
+    "violations",
+    "fallbacks",
+)
+
+
+def eval_points(K: int, every: int) -> list[int]:
+    """Training-episode counts after which the agent is evaluated.
+
+    ``0`` (before any online update), every ``every``-th episode, and ``K`` (the end).
+    """
+    if K < 0 or every < 1:
+        raise ValueError(f"K={K} must be >= 0 and every={every} >= 1")
+    return sorted({0, K, *range(every, K + 1, every)})
+
+
+def evaluate_modes(
+    cfg: ExperimentConfig,
+    plant: BatchPlant,
+    model: LTVModel,
+    sim: Simulator,
+    agent: BaseAlgorithm | Callable[[np.ndarray], Any] | None,
+    *,
+    seed: int,
+    episodes: int,
+    modes: tuple[str, ...] = EVAL_MODES,
+    k: int = 0,
+    K: int | None = None,
+    stream: int = envs.ONLINE_EVAL_STREAM,
+) -> list[dict[str, Any]]:
+    """Deterministic episodes of each mode on held-out realizations, without learning.
+
+    Each mode is a fresh deployment: a new :class:`~ilcirl_core.envs.OnlineFusionEnv`
+    (fresh informer, episode counter 1) on ``default_rng([seed, stream])``, reset with
+    ``seed`` and run for ``episodes`` consecutive batches (the informer keeps learning batch
+    to batch inside the evaluation, exactly as it would in deployment). The sequence of
+    disturbances and noise is therefore identical for every mode, every evaluation point
+    and every method evaluated with the same ``seed``. The agent only acts through
+    ``predict(obs, deterministic=True)`` (or its callable): no sampling, no rollout buffer,
+    no optimizer step; the training env is not touched.
+
+    Modes: ``agent_alone`` (θ = 0: the agent's clipped flow is applied; the informer only
+    filters and its QP keeps solving, so its fallbacks under the agent's inputs are still
+    counted), ``fused`` (θ of Eq. 44 with the schedule ``(K − k)/K`` at training episode
+    ``k``, Eq. 43), ``informer_alone`` (θ = 1, the informer's own proposal; ``agent`` is
+    not used).
+
+    Parameters
+    ----------
+    cfg, plant, model, sim
+        Config, the controller's plant model, LTV model, simulator of the true plant.
+    agent
+        SB3 model or ``obs -> raw action`` callable; may be None if only
+        ``informer_alone`` is asked for.
+    seed
+        Seed of the held-out realizations.
+    episodes
+        Batches per mode.
+    modes
+        Subset of :data:`EVAL_MODES`.
+    k, K
+        Training episodes done and total (Eq. 44's schedule; ``K`` defaults to
+        ``cfg.online.episodes``).
+    stream
+        Seed stream (:data:`envs.ONLINE_EVAL_STREAM` during training).
+
+    Returns
+    -------
+    list of dict
+        One row per (mode, episode): ``mode``, ``eval_episode`` (1-based) and
+        :data:`EVAL_METRICS`.
+    """
+    theta = {"agent_alone": 0.0, "fused": None, "informer_alone": 1.0}
+    rows: list[dict[str, Any]] = []
+    for mode in modes:
+        if mode not in theta:
+            raise ValueError(f"unknown evaluation mode {mode!r}; allowed: {EVAL_MODES}")
+        if mode != "informer_alone" and agent is None:
+            raise ValueError(f"mode {mode!r} needs an agent")
+        env = envs.OnlineFusionEnv(
+            cfg,
+            model,
+            plant,
+            sim,
+            seed=seed,
+            stream=stream,
+            K=K,
+            theta_override=theta[mode],
+            theta_episode=k if mode == "fused" else None,
+        )
+        policy = None if mode == "informer_alone" else agent
+        for i in range(episodes):
+            m = envs.run_episode(env, policy, seed=seed if i == 0 else None)
+            rows.append({"mode": mode, "eval_episode": i + 1, **{c: m[c] for c in EVAL_METRICS}})
+    return rows
+
+
+def evaluation_table(raw: pd.DataFrame) -> pd.DataFrame:
+    """Aggregate per-episode evaluation rows per (method, seed, train_episode, mode).
+
+    Means of :data:`EVAL_METRICS` over the evaluation episodes, plus ``violations_sum`` and
+    ``fallbacks_sum`` (totals over the episodes), ``mse_T_last`` (the last evaluation
+    episode, once the informer's filter has learned the repetitive disturbance) and
+    ``eval_episodes``.
+    """
+    keys = ["method", "seed", "train_episode", "mode"]
+    g = raw.groupby(keys, sort=False)
+    out = g[list(EVAL_METRICS)].mean()
+    out["violations_sum"] = g["violations"].sum()
+    out["fallbacks_sum"] = g["fallbacks"].sum()
+    out["mse_T_last"] = raw.sort_values("eval_episode", kind="stable").groupby(keys)["mse_T"].last()
+    out["eval_episodes"] = g.size().astype("int64")
+    return out.reset_index()
+
+
+class TrainingEvaluator:
+    """Run :func:`evaluate_modes` at the :func:`eval_points` of one training run.
+
+    Call it with the number of finished training episodes (``0`` before training, then as
+    ``on_episode`` of :func:`train_episodes`); it evaluates only at the evaluation points.
+    The ``informer_alone`` episodes do not depend on the agent or on ``k``, so they are
+    computed once and repeated at every point (bit-identical by construction).
+
+    Parameters
+    ----------
+    cfg, plant, model, sim
+        As for :func:`evaluate_modes` (``cfg.online.eval_every`` and ``eval_episodes``).
+    agent
+        The agent being trained (read only).
+    method, seed, K
+        Labels of the rows, seed of the held-out realizations, total training episodes.
+    modes
+        Evaluation modes.
+    """
+
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        plant: BatchPlant,
+        model: LTVModel,
+        sim: Simulator,
+        agent: BaseAlgorithm,
+        *,
+        method: str,
+        seed: int,
+        K: int,
+        modes: tuple[str, ...] = EVAL_MODES,
+    ) -> None:
+        self.cfg, self.plant, self.model, self.sim = cfg, plant, model, sim
+        self.agent, self.method, self.seed, self.K = agent, method, int(seed), int(K)
+        self.modes = modes
+        self.points = set(eval_points(self.K, cfg.online.eval_every))
+        self.rows: list[dict[str, Any]] = []
+        self._informer_rows: list[dict[str, Any]] | None = None
+
+    def __call__(self, n: int) -> None:
+        """Evaluate after ``n`` training episodes if ``n`` is an evaluation point."""
+        if n not in self.points:
+            return
+        o = self.cfg.online
+        agent_modes = tuple(m for m in self.modes if m != "informer_alone")
+        rows = evaluate_modes(
+            self.cfg,
+            self.plant,
+            self.model,
+            self.sim,
+            self.agent,
+            seed=self.seed,
+            episodes=o.eval_episodes,
+            modes=agent_modes,
+            k=n,
+            K=self.K,
+        )
+        if "informer_alone" in self.modes:
+            if self._informer_rows is None:
+                self._informer_rows = evaluate_modes(
+                    self.cfg,
+                    self.plant,
+                    self.model,
+                    self.sim,
+                    None,
+                    seed=self.seed,
+                    episodes=o.eval_episodes,
+                    modes=("informer_alone",),
+                    K=self.K,
+                )
+            rows += [dict(r) for r in self._informer_rows]
+        for r in rows:
+            self.rows.append({"method": self.method, "seed": self.seed, "train_episode": n, **r})
+
+    def frame(self) -> pd.DataFrame:
+        """Per-episode rows collected so far."""
+        df = pd.DataFrame(self.rows)
+        if not df.empty:
+            df["seed"] = df["seed"].astype("int64")
+            df["train_episode"] = df["train_episode"].astype("int64")
+            df["eval_episode"] = df["eval_episode"].astype("int64")
+        return df
+
+
+def _evaluation_outputs(
+    raw: pd.DataFrame,
+) -> tuple[pd.DataFrame, pd.DataFrame, dict[str, float]]:
+    """``(evaluation table, series, scalar metrics)`` of the per-episode evaluation rows."""
+    table = evaluation_table(raw)
+    parts = [
+        _series(
+            g,
+            "train_episode",
+            f"eval/{method}/{mode}/seed{seed}/",
+            list(EVAL_SERIES_METRICS),
+        )
+        for (method, mode, seed), g in table.groupby(["method", "mode", "seed"], sort=False)
+    ]
+    metrics: dict[str, float] = {}
+    for (method, mode), g in table.groupby(["method", "mode"], sort=False):
+        for name, n in (
+            ("start", int(g["train_episode"].min())),
+            ("end", int(g["train_episode"].max())),
+        ):
+            at = g[g["train_episode"] == n]
+            for c in ("mse_T", "CB_final", "econ_cost", "fallbacks_sum", "violations_sum"):
+                metrics[f"{method}_eval_{mode}_{c}_{name}"] = float(at[c].mean())
+    return table, pd.concat(parts, ignore_index=True), metrics
 
 
 # ---------------------------------------------------------------------------- stage 4
@@ -401,11 +658,22 @@ def run_online(
     ``online.log_std_init``, and trains for exactly ``K = online.episodes`` episodes (fresh
     optimizer state). θ follows Eq. 44 with the episode index.
 
+    Evaluation (issue 7.1): before the first training episode, after every
+    ``online.eval_every`` episodes and after the last, :class:`TrainingEvaluator` runs
+    ``online.eval_episodes`` deterministic batches per mode (agent alone θ = 0, fused with
+    Eq. 44 at the current ``k``, informer alone θ = 1) on the held-out stream
+    :data:`envs.ONLINE_EVAL_STREAM` of the seed. It never updates the agent nor touches
+    the training env, so the training run is bit-identical with or without it.
+
     Returns
     -------
     StageOutput
-        Table ``episodes`` (method, seed, episode, metrics, wall time) and ``comparison``
-        (window statistics); blobs ``agent_seed<s>.zip`` and ``agent.zip`` (first seed).
+        Tables ``episodes`` (method, seed, episode, metrics, wall time), ``comparison``
+        (window statistics), ``trajectories`` (per step), ``evaluation`` (per seed,
+        training episode and mode, :func:`evaluation_table`) and ``evaluation_episodes``
+        (its per-episode rows); series of the training metrics (``ilcirl/seed<s>/<m>``)
+        and of the evaluation (``eval/ilcirl/<mode>/seed<s>/<m>``, step = training
+        episode); blobs ``agent_seed<s>.zip`` and ``agent.zip`` (first seed).
     """
     o = cfg.online
     plant, model, sim = _context(cfg, rto, ltv)
@@ -413,6 +681,7 @@ def run_online(
     K, grand = o.episodes, o.episodes * len(o.seeds)
     tables: list[pd.DataFrame] = []
     traj_tables: list[pd.DataFrame] = []
+    eval_frames: list[pd.DataFrame] = []
     blobs: dict[str, bytes] = {}
     times: dict[str, float] = {}
     for i, s in enumerate(o.seeds):
@@ -420,16 +689,32 @@ def run_online(
         agent = agents.make_ppo(cfg, env, s, log_std_init=o.log_std_init)
         agent.policy.load_state_dict(pre.policy.state_dict())
         agents.set_log_std(agent, o.log_std_init)
+        evaluator = TrainingEvaluator(cfg, plant, model, sim, agent, method="ilcirl", seed=s, K=K)
+        t0 = time.perf_counter()
+        evaluator(0)
+        times[f"eval_wall_s_seed{s}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         trajs: list[dict[str, np.ndarray]] = []
-        rows = train_episodes(agent, K, model.N, progress, i * K, grand, trajectories=trajs)
-        times[f"wall_s_seed{s}"] = time.perf_counter() - t0
+        rows = train_episodes(
+            agent, K, model.N, progress, i * K, grand, trajectories=trajs, on_episode=evaluator
+        )
+        wall = time.perf_counter() - t0
+        train_wall = rows[-1]["wall_s"] if rows else wall
+        times[f"wall_s_seed{s}"] = train_wall
+        times[f"eval_wall_s_seed{s}"] += wall - train_wall
         tables.append(_episodes_table(rows, "ilcirl", s))
         traj_tables.append(trajectory_table(trajs, "ilcirl", s, cfg.dt_h))
+        eval_frames.append(evaluator.frame())
         blobs[f"agent_seed{s}.zip"] = agents.save_agent(agent)
     blobs["agent.zip"] = blobs[f"agent_seed{o.seeds[0]}.zip"]
     episodes = pd.concat(tables, ignore_index=True)
-    return _episode_output(episodes, blobs, times, pd.concat(traj_tables, ignore_index=True))
+    return _episode_output(
+        episodes,
+        blobs,
+        times,
+        pd.concat(traj_tables, ignore_index=True),
+        pd.concat(eval_frames, ignore_index=True),
+    )
 
 
 def _episode_output(
@@ -437,6 +722,7 @@ def _episode_output(
     blobs: dict[str, bytes],
     times: dict[str, float],
     trajectories: pd.DataFrame | None = None,
+    evaluation_episodes: pd.DataFrame | None = None,
 ) -> StageOutput:
     comp = window_stats(episodes, ["method"])
     parts = []
@@ -444,11 +730,19 @@ def _episode_output(
         cols = [c for c in COMPARISON_METRICS if c in g]
         parts.append(_series(g, "episode", f"{method}/seed{seed}/", cols))
     metrics: dict[str, float] = dict(times)
-    for _, r in comp[comp["metric"].isin(["mse_T", "theta_mean"])].iterrows():
+    for _, r in comp[comp["metric"].isin(["mse_T", "theta_mean", "fallbacks"])].iterrows():
         metrics[f"{r['method']}_{r['metric']}_{r['window']}"] = float(r["mean"])
+    tables = {"episodes": episodes, "comparison": comp}
+    if trajectories is not None:
+        tables["trajectories"] = trajectories
+    if evaluation_episodes is not None and not evaluation_episodes.empty:
+        ev_table, ev_series, ev_metrics = _evaluation_outputs(evaluation_episodes)
+        tables["evaluation"] = ev_table
+        tables["evaluation_episodes"] = evaluation_episodes
+        parts.append(ev_series)
+        metrics.update(ev_metrics)
     return StageOutput(
-        tables={"episodes": episodes, "comparison": comp}
-        | ({} if trajectories is None else {"trajectories": trajectories}),
+        tables=tables,
         metrics=metrics,
         series=pd.concat(parts, ignore_index=True),
         blobs=blobs,
@@ -490,27 +784,49 @@ def run_baseline(
     log-std (``online.log_std_init``), the same disturbance and noise realizations. With
     ``online_tables`` (stage 5's tables) the comparison table also holds IL-CIRL.
 
+    Evaluation: at the same points and on the same held-out realizations as stage 5
+    (:class:`TrainingEvaluator`), plain PPO alone (mode ``agent_alone``) and the informer
+    alone (``informer_alone``, the reference), so the evaluation of the two agents is
+    directly comparable. With ``online_tables`` holding an ``evaluation_episodes`` table,
+    IL-CIRL's evaluation rows are included.
+
     Returns
     -------
     StageOutput
-        Tables ``episodes`` (methods ``ppo`` and ``informer``, plus ``ilcirl`` if given) and
-        ``comparison``; blobs ``agent_seed<s>.zip`` and ``agent.zip`` (plain PPO).
+        Tables ``episodes`` (methods ``ppo`` and ``informer``, plus ``ilcirl`` if given),
+        ``comparison``, ``trajectories``, ``evaluation`` and ``evaluation_episodes``;
+        blobs ``agent_seed<s>.zip`` and ``agent.zip`` (plain PPO).
     """
     o = cfg.online
     plant, model, sim = _context(cfg, rto, ltv)
     K, grand = o.episodes, 2 * o.episodes * len(o.seeds)
     tables: list[pd.DataFrame] = []
     traj_tables: list[pd.DataFrame] = []
+    eval_frames: list[pd.DataFrame] = []
     blobs: dict[str, bytes] = {}
     times: dict[str, float] = {}
     done = 0
     for s in o.seeds:
         env = envs.PlantEnv(cfg, model, plant, sim, seed=s)
         agent = agents.make_ppo(cfg, env, s, log_std_init=o.log_std_init)
-        t0 = time.perf_counter()
+        evaluator = TrainingEvaluator(
+            cfg,
+            plant,
+            model,
+            sim,
+            agent,
+            method="ppo",
+            seed=s,
+            K=K,
+            modes=("agent_alone", "informer_alone"),
+        )
+        evaluator(0)
         trajs: list[dict[str, np.ndarray]] = []
-        rows = train_episodes(agent, K, model.N, progress, done, grand, trajectories=trajs)
-        times[f"ppo_wall_s_seed{s}"] = time.perf_counter() - t0
+        rows = train_episodes(
+            agent, K, model.N, progress, done, grand, trajectories=trajs, on_episode=evaluator
+        )
+        times[f"ppo_wall_s_seed{s}"] = rows[-1]["wall_s"] if rows else 0.0
+        eval_frames.append(evaluator.frame())
         traj_tables.append(trajectory_table(trajs, "ppo", s, cfg.dt_h))
         done += K
         tables.append(_episodes_table(rows, "ppo", s))
@@ -525,5 +841,202 @@ def run_baseline(
     blobs["agent.zip"] = blobs[f"agent_seed{o.seeds[0]}.zip"]
     if online_tables is not None:
         tables.insert(0, online_tables["episodes"])
+        if "evaluation_episodes" in online_tables:
+            eval_frames.insert(0, online_tables["evaluation_episodes"])
     episodes = pd.concat(tables, ignore_index=True)
-    return _episode_output(episodes, blobs, times, pd.concat(traj_tables, ignore_index=True))
+    return _episode_output(
+        episodes,
+        blobs,
+        times,
+        pd.concat(traj_tables, ignore_index=True),
+        pd.concat(eval_frames, ignore_index=True),
+    )
+
+
+# ------------------------------------------------------------------- studies (issue 7)
+def with_online(cfg: ExperimentConfig, **updates: Any) -> ExperimentConfig:
+    """``cfg`` with ``online`` fields replaced, validated like a loaded config."""
+    data = cfg.model_dump(mode="json")
+    data["online"] = {**data["online"], **updates}
+    return ExperimentConfig.model_validate(data)
+
+
+#: per-seed columns of the exploration study (mode, metric, column of the evaluation table)
+_STUDY_EVAL: tuple[tuple[str, str], ...] = (
+    ("agent_alone", "mse_T"),
+    ("agent_alone", "mse_T_last"),
+    ("agent_alone", "CB_final"),
+    ("agent_alone", "econ_cost"),
+    ("agent_alone", "violations_sum"),
+    ("agent_alone", "fallbacks_sum"),
+    ("fused", "mse_T"),
+    ("informer_alone", "mse_T"),
+    ("informer_alone", "mse_T_last"),
+    ("informer_alone", "CB_final"),
+    ("informer_alone", "econ_cost"),
+)
+
+
+def _study_seed_rows(out: StageOutput, value: float) -> list[dict[str, Any]]:
+    ev = out.tables["evaluation"]
+    eps = out.tables["episodes"]
+    rows: list[dict[str, Any]] = []
+    for s, g in eps.groupby("seed", sort=True):
+        g = g.sort_values("episode")
+        row: dict[str, Any] = {"log_std_init": float(value), "seed": int(s)}
+        row["train_mse_T_first_10"] = float(g.head(10)["mse_T"].mean())
+        row["train_mse_T_last_100"] = float(g.tail(100)["mse_T"].mean())
+        row["train_violations_sum"] = float(g["violations"].sum())
+        row["train_fallbacks_sum"] = float(g["fallbacks"].sum())
+        e = ev[ev["seed"] == s]
+        end = e[e["train_episode"] == e["train_episode"].max()].set_index("mode")
+        for mode, col in _STUDY_EVAL:
+            row[f"eval_{mode}_{col}_end"] = float(end.loc[mode, col])
+        row["eval_agent_alone_mse_T_best"] = float(e.loc[e["mode"] == "agent_alone", "mse_T"].min())
+        rows.append(row)
+    return rows
+
+
+@_single_thread
+def run_exploration_study(
+    cfg: ExperimentConfig,
+    rto: Tables,
+    ltv: Tables,
+    pretrain_blobs: dict[str, bytes],
+    log_stds: list[float] | tuple[float, ...],
+    progress: Progress | None = None,
+) -> StageOutput:
+    """Issue 7.2: stage 5 for a grid of post-pretraining log-stds, same seeds.
+
+    Behaviour cloning fits the policy mean only, so the Gaussian's spread at the start of
+    online training is a free choice (``online.log_std_init``, raw action units: the flow's
+    std is ``5·exp(log_std)`` L/s). While θ of Eq. 44 is large the informer masks the
+    exploration noise; as ``(K − k)/K → 0`` the noisy agent takes over. For each value
+    ``v`` this runs :func:`run_online` with ``online.log_std_init = v`` (everything else,
+    seeds included, unchanged) and reports training-time and deterministic evaluation
+    errors.
+
+    Parameters
+    ----------
+    cfg, rto, ltv, pretrain_blobs
+        As for :func:`run_online`.
+    log_stds
+        Values of ``online.log_std_init``.
+    progress
+        Optional ``(done, total)`` over all values.
+
+    Returns
+    -------
+    StageOutput
+        Tables ``study`` (per value: means over seeds, and min/max over seeds of the main
+        errors), ``study_seeds`` (per value and seed: training MSE of T over the first 10
+        and last 100 episodes (stochastic actions, as Fig. 16), violations and informer
+        fallbacks during training; at the last evaluation point the agent-alone, fused and
+        informer-alone MSE of T, C_B(T_f), Eq.-57 cost, violations and fallbacks),
+        ``episodes`` and ``evaluation`` of all runs with a ``log_std_init`` column; series
+        ``study/log_std<v>/eval/<mode>/seed<s>/mse_T``; blobs
+        ``agent_logstd<v>_seed<s>.zip``.
+    """
+    if not log_stds:
+        raise ValueError("log_stds must not be empty")
+    K, n_seeds = cfg.online.episodes, len(cfg.online.seeds)
+    grand = K * n_seeds * len(log_stds)
+    seed_rows: list[dict[str, Any]] = []
+    eps_parts: list[pd.DataFrame] = []
+    ev_parts: list[pd.DataFrame] = []
+    series_parts: list[pd.DataFrame] = []
+    blobs: dict[str, bytes] = {}
+    for j, v in enumerate(log_stds):
+        sub = with_online(cfg, log_std_init=float(v))
+        offset = j * K * n_seeds
+
+        def sub_progress(done: int, total: int, _off: int = offset) -> None:
+            if progress is not None:
+                progress(_off + done, grand)
+
+        out = run_online(sub, rto, ltv, pretrain_blobs, progress=sub_progress)
+        seed_rows += _study_seed_rows(out, float(v))
+        for name in ("episodes", "evaluation"):
+            t = out.tables[name].copy()
+            t.insert(0, "log_std_init", float(v))
+            (eps_parts if name == "episodes" else ev_parts).append(t)
+        ev = out.tables["evaluation"]
+        for (mode, s), g in ev.groupby(["mode", "seed"], sort=False):
+            series_parts.append(
+                _series(g, "train_episode", f"study/log_std{v:g}/eval/{mode}/seed{s}/", ["mse_T"])
+            )
+        for s in cfg.online.seeds:
+            blobs[f"agent_logstd{v:g}_seed{s}.zip"] = out.blobs[f"agent_seed{s}.zip"]
+    per_seed = pd.DataFrame(seed_rows)
+    value_cols = [c for c in per_seed.columns if c not in ("log_std_init", "seed")]
+    g = per_seed.groupby("log_std_init", sort=False)
+    study = g[value_cols].mean()
+    for c in ("train_mse_T_last_100", "eval_agent_alone_mse_T_end"):
+        study[f"{c}_min"] = g[c].min()
+        study[f"{c}_max"] = g[c].max()
+    study["n_seeds"] = g.size().astype("int64")
+    study = study.reset_index()
+    metrics = {
+        f"log_std{r['log_std_init']:g}_{c}": float(r[c])
+        for _, r in study.iterrows()
+        for c in ("train_mse_T_last_100", "eval_agent_alone_mse_T_end", "train_fallbacks_sum")
+    }
+    return StageOutput(
+        tables={
+            "study": study,
+            "study_seeds": per_seed,
+            "episodes": pd.concat(eps_parts, ignore_index=True),
+            "evaluation": pd.concat(ev_parts, ignore_index=True),
+        },
+        metrics=metrics,
+        series=pd.concat(series_parts, ignore_index=True),
+        blobs=blobs,
+        summary={"log_stds": [float(v) for v in log_stds], **metrics},
+    )
+
+
+@_single_thread
+def compare_agent_vs_informer(
+    cfg: ExperimentConfig,
+    rto: Tables,
+    ltv: Tables,
+    agent_blob: bytes,
+    episodes: int,
+    seeds: list[int] | tuple[int, ...],
+    stream: int = envs.ONLINE_TEST_STREAM,
+) -> pd.DataFrame:
+    """Issue 7.5: the trained agent alone against the informer alone, same realizations.
+
+    For each seed, ``episodes`` consecutive batches of the true plant
+    (``disturbance.kinetics_scale`` sets the model mismatch) on held-out realizations
+    ``default_rng([seed, stream])`` (by default :data:`envs.ONLINE_TEST_STREAM`, used by
+    neither training nor the training-time evaluation): the agent deterministic with θ = 0
+    (the informer only filters, Eq. 45's estimate is the observation) and the informer alone
+    with θ = 1, each a fresh deployment (:func:`evaluate_modes`).
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per (seed, mode, eval_episode) with :data:`EVAL_METRICS` (MSE of T in K²,
+        C_B(T_f), Eq.-57 cost, bound violations, informer fallbacks, ...).
+    """
+    plant, model, sim = _context(cfg, rto, ltv)
+    agent = agents.load_agent(agent_blob)
+    rows: list[dict[str, Any]] = []
+    for s in seeds:
+        for r in evaluate_modes(
+            cfg,
+            plant,
+            model,
+            sim,
+            agent,
+            seed=int(s),
+            episodes=episodes,
+            modes=("agent_alone", "informer_alone"),
+            k=cfg.online.episodes,
+            stream=stream,
+        ):
+            rows.append({"seed": int(s), **r})
+    df = pd.DataFrame(rows)
+    df["seed"] = df["seed"].astype("int64")
+    return df
