@@ -103,13 +103,16 @@ def test_status_reports_cached_missing_and_corrupt(
 
 def test_installed_script_runs_from_another_directory(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "MLFLOW_"))}
-    # default data folder: the repository's data/, whatever the working directory
+    # default data folder: the repository's data/, whatever the working directory (Prefect's
+    # home is moved to tmp only so that importing tasks creates nothing in the repository)
+    env["ILCIRL_PREFECT_HOME"] = str(tmp_path / "prefect")
     probe = "from tasks.settings import get_settings; print(get_settings().data_dir)"
     out = subprocess.run(
         [sys.executable, "-c", probe], cwd=tmp_path, env=env, capture_output=True, text=True
     )
     assert out.stdout.strip() == str(REPO / "data"), out.stderr
     # the console script, from elsewhere, with a relative config path of the repository
+    env.pop("ILCIRL_PREFECT_HOME")
     env["ILCIRL_DATA_DIR"] = str(tmp_path / "data")
     res = subprocess.run(
         [str(ILCIRL), "status", "--config", "configs/quick.yaml"],
