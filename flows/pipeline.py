@@ -31,10 +31,11 @@ from tasks.tracking import Tracker
 PIPELINE: tuple[str, ...] = (
     "rto",
     "ltv",
-    # "ilc_study",
-    # "pretrain",
-    # "online",
-    # "baseline",
+    "ilc_study",
+    "pretrain",
+    "online",
+    "baseline",
+    "compare",
 )
 
 Action = Literal["run", "refresh", "skip"]

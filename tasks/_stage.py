@@ -91,6 +91,16 @@ def _logger() -> logging.Logger | logging.LoggerAdapter[logging.Logger]:
     return logging.getLogger("ilcirl.stage")
 
 
+class Upstream(dict):  # type: ignore[type-arg]
+    """The upstream stages' tables by stage name, with their binary outputs in ``blobs``.
+
+    ``upstream["pretrain"]`` are the tables of stage ``pretrain``;
+    ``upstream.blobs["pretrain"]["agent.zip"]`` is one of its blobs (checksum-verified).
+    """
+
+    blobs: dict[str, dict[str, bytes]]
+
+
 @dataclass(frozen=True, kw_only=True)
 class StageSpec:
     """Everything the pipeline needs to know about one stage (keyword-only fields).
@@ -342,7 +352,11 @@ def _compute_and_store(
     up_keys: Mapping[str, str],
     progress: bool,
 ) -> Manifest:
-    tables = {u: store.load_tables(upstream[u]) for u in spec.upstream}
+    tables = Upstream({u: store.load_tables(upstream[u]) for u in spec.upstream})
+    tables.blobs = {
+        u: {name: store.load_blob(upstream[u], name) for name in upstream[u].get("blobs", [])}
+        for u in spec.upstream
+    }
     bar = _Bar(spec.name, progress)
     t0 = time.perf_counter()
     try:

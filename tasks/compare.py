@@ -1,0 +1,52 @@
+"""Stage 7, ``compare``: IL-CIRL against plain PPO and the informer alone (Fig. 16)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+from prefect import task
+
+from ilcirl_core.compare import run_compare
+from ilcirl_core.config import ExperimentConfig
+from ilcirl_core.stages import Progress, StageOutput, Tables
+from tasks._stage import StageSpec, stage_state, task_options
+from tasks.store import Manifest
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+    from prefect.states import State
+
+
+def _compute(
+    cfg: ExperimentConfig, upstream: Mapping[str, Tables], progress: Progress
+) -> StageOutput:
+    return run_compare(upstream["online"], upstream["baseline"])
+
+
+def _figures(out: StageOutput) -> dict[str, Figure]:
+    from ilcirl_core.figures import comparison_figures
+
+    return comparison_figures(out.tables["episodes"], out.tables.get("evaluation"))
+
+
+SPEC = StageSpec(
+    name="compare",
+    version=1,
+    reads=(),
+    upstream=("online", "baseline"),
+    compute=_compute,
+    figures=_figures,
+    description="comparison table IL-CIRL vs PPO vs informer alone (first, first 10, last 100)",
+)
+
+
+@task(**task_options(SPEC))
+def run(
+    cfg: ExperimentConfig,
+    upstream: Mapping[str, Manifest] | None = None,
+    refresh: bool = False,
+    parent_run_id: str | None = None,
+) -> State:
+    """Prefect task of stage 7; the result is the artifact's manifest (``tasks._stage``)."""
+    return stage_state(SPEC, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id)

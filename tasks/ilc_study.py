@@ -1,0 +1,51 @@
+"""Stage 3, ``ilc_study``: the hierarchical KF-ILC informer on the nonlinear plant (Sec. 4.2)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+from prefect import task
+
+from ilcirl_core.config import ExperimentConfig
+from ilcirl_core.stages import STAGE_READS, Progress, StageOutput, Tables, run_ilc_study
+from tasks._stage import StageSpec, stage_state, task_options
+from tasks.store import Manifest
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+    from prefect.states import State
+
+
+def _compute(
+    cfg: ExperimentConfig, upstream: Mapping[str, Tables], progress: Progress
+) -> StageOutput:
+    return run_ilc_study(cfg, upstream["rto"], upstream["ltv"], progress=progress)
+
+
+def _figures(out: StageOutput) -> dict[str, Figure]:
+    from ilcirl_core.figures import ilc_study_figures
+
+    return ilc_study_figures(out.tables)
+
+
+SPEC = StageSpec(
+    name="ilc_study",
+    version=1,
+    reads=STAGE_READS["ilc_study"],
+    upstream=("rto", "ltv"),
+    compute=_compute,
+    figures=_figures,
+    description="KF-ILC convergence on the nonlinear plant vs each layer alone and open loop",
+)
+
+
+@task(**task_options(SPEC))
+def run(
+    cfg: ExperimentConfig,
+    upstream: Mapping[str, Manifest] | None = None,
+    refresh: bool = False,
+    parent_run_id: str | None = None,
+) -> State:
+    """Prefect task of stage 3; the result is the artifact's manifest (see ``tasks._stage``)."""
+    return stage_state(SPEC, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id)

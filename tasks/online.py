@@ -1,0 +1,55 @@
+"""Stage 5, ``online``: Algorithm 2, online fusion training on the nonlinear plant."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+from prefect import task
+
+from ilcirl_core.config import ExperimentConfig
+from ilcirl_core.rl_stages import RL_STAGE_READS, run_online
+from ilcirl_core.stages import Progress, StageOutput, Tables
+from tasks._stage import StageSpec, stage_state, task_options
+from tasks.store import Manifest
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+    from prefect.states import State
+
+
+def _compute(
+    cfg: ExperimentConfig, upstream: Mapping[str, Tables], progress: Progress
+) -> StageOutput:
+    blobs = upstream.blobs["pretrain"]  # type: ignore[attr-defined]
+    out = run_online(cfg, upstream["rto"], upstream["ltv"], blobs, progress=progress)
+    out.tables["nominal"] = upstream["rto"]["trajectory"]
+    return out
+
+
+def _figures(out: StageOutput) -> dict[str, Figure]:
+    from ilcirl_core.figures import online_figures
+
+    return online_figures(out.tables)
+
+
+SPEC = StageSpec(
+    name="online",
+    version=1,
+    reads=RL_STAGE_READS["online"],
+    upstream=("rto", "ltv", "pretrain"),
+    compute=_compute,
+    figures=_figures,
+    description="online IL-CIRL: pretrained agent fused with the informer, K episodes (Eqs. 43-44)",
+)
+
+
+@task(**task_options(SPEC))
+def run(
+    cfg: ExperimentConfig,
+    upstream: Mapping[str, Manifest] | None = None,
+    refresh: bool = False,
+    parent_run_id: str | None = None,
+) -> State:
+    """Prefect task of stage 5; the result is the artifact's manifest (``tasks._stage``)."""
+    return stage_state(SPEC, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id)

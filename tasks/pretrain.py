@@ -1,0 +1,54 @@
+"""Stage 4, ``pretrain``: Algorithm 1 (PPO imitation of the informer) and behaviour cloning."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+from prefect import task
+
+from ilcirl_core.config import ExperimentConfig
+from ilcirl_core.rl_stages import RL_STAGE_READS, run_pretrain
+from ilcirl_core.stages import Progress, StageOutput, Tables
+from tasks._stage import StageSpec, stage_state, task_options
+from tasks.store import Manifest
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+    from prefect.states import State
+
+
+def _compute(
+    cfg: ExperimentConfig, upstream: Mapping[str, Tables], progress: Progress
+) -> StageOutput:
+    out = run_pretrain(cfg, upstream["rto"], upstream["ltv"], progress=progress)
+    out.tables["nominal"] = upstream["rto"]["trajectory"]
+    return out
+
+
+def _figures(out: StageOutput) -> dict[str, Figure]:
+    from ilcirl_core.figures import pretrain_figures
+
+    return pretrain_figures(out.tables)
+
+
+SPEC = StageSpec(
+    name="pretrain",
+    version=1,
+    reads=RL_STAGE_READS["pretrain"],
+    upstream=("rto", "ltv"),
+    compute=_compute,
+    figures=_figures,
+    description="offline pretraining on the LTV model: Algorithm 1 and behaviour cloning",
+)
+
+
+@task(**task_options(SPEC))
+def run(
+    cfg: ExperimentConfig,
+    upstream: Mapping[str, Manifest] | None = None,
+    refresh: bool = False,
+    parent_run_id: str | None = None,
+) -> State:
+    """Prefect task of stage 4; the result is the artifact's manifest (``tasks._stage``)."""
+    return stage_state(SPEC, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id)
