@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ilcirl_core._native import quiet_native_stdout
 from ilcirl_core.config import DisturbanceConfig, ILCConfig
 from ilcirl_core.kalman import (
     batch_noise_covariance,
@@ -149,9 +150,10 @@ class ILCQP:
                 }
             )
         self.solver_name = solver
-        self._solver = ca.conic(
-            "ilc_qp", solver, {"h": self._H_dm.sparsity(), "a": self._A_dm.sparsity()}, opts
-        )
+        with quiet_native_stdout():
+            self._solver = ca.conic(
+                "ilc_qp", solver, {"h": self._H_dm.sparsity(), "a": self._A_dm.sparsity()}, opts
+            )
         # one packed input vector (g, lba, uba, lbx, ubx, x0, lam_x0, lam_a0) and one packed
         # output (x, lam_x, lam_a) with H and A embedded as constants: a single numpy<->DM
         # conversion per solve instead of ten (the conversions dominated the call)
@@ -174,6 +176,7 @@ class ILCQP:
         self._packed_fn = ca.Function(
             "ilc_qp_packed", [packed], [ca.vertcat(res["x"], res["lam_x"], res["lam_a"])]
         )
+        self._first_call = True
         self._x0 = np.zeros(self.nv)
         self._lam_x0 = np.zeros(self.nv)
         self._lam_a0 = np.zeros(2 * nc)
@@ -225,7 +228,12 @@ class ILCQP:
         x0 = self._x0.copy()
         x0[: N * nu] = np.clip(x0[: N * nu], lbx[: N * nu], ubx[: N * nu])
         args = np.concatenate([g, lba, uba, lbx, ubx, x0, self._lam_x0, self._lam_a0])
-        out = np.asarray(self._packed_fn(np.clip(args, -1e20, 1e20))).ravel()
+        if self._first_call:  # qpOASES prints its banner on first use
+            with quiet_native_stdout():
+                out = np.asarray(self._packed_fn(np.clip(args, -1e20, 1e20))).ravel()
+            self._first_call = False
+        else:
+            out = np.asarray(self._packed_fn(np.clip(args, -1e20, 1e20))).ravel()
         nv = self.nv
         z = out[:nv]
         # the solver's status is not exposed through the packed call: accept the solution

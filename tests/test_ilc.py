@@ -331,3 +331,22 @@ def test_disturbance_process_walk_options():
     np.testing.assert_array_equal(still.d_bar, -5.0)
     std = DisturbanceConfig(v=0.3, spec="std")
     assert std.variance("v") == pytest.approx(0.09)
+
+
+def test_informer_prints_nothing_to_stdout():
+    # qpOASES writes a licence banner from C; the core must keep the terminal clean
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT
+
+    code = (
+        "from tests.helpers import rto_ltv\n"
+        "from ilcirl_core.ilc import HierarchicalILC\n"
+        "cfg, _, _, plant, model = rto_ltv('paper')\n"
+        "inf = HierarchicalILC(model, plant, cfg.ilc, cfg.disturbance)\n"
+        "inf.action(0)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == ""
