@@ -40,6 +40,7 @@ ltv:
   validation_batches: 20
   sigma_u: 0.1      # L/s
   sigma_d: 1.0      # K
+  validation_seed: 0
 disturbance:        # Section 4.2, Eqs. 8-9
   TJ0_actual: 318.0 # K (-5 K repetitive offset)
   v: 0.3            # within-batch random disturbance

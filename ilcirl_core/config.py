@@ -103,6 +103,9 @@ class LTVConfig(_Frozen):
     validation_batches: int = Field(20, ge=1, le=10000, description="perturbed batches")
     sigma_u: float = Field(0.1, ge=0, description="validation input perturbation, L/s")
     sigma_d: float = Field(1.0, ge=0, description="validation disturbance perturbation, K")
+    validation_seed: int = Field(
+        0, ge=0, lt=2**31, description="seed of the validation draws (not the study seed)"
+    )
 
 
 class DisturbanceConfig(_Frozen):

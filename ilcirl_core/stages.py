@@ -29,7 +29,7 @@ Progress = Callable[[int, int], None]
 #: top-level config fields each stage reads (and whose values key its artifact)
 STAGE_READS: dict[str, tuple[str, ...]] = {
     "rto": ("reactor", "time", "rto"),
-    "ltv": ("reactor", "time", "rto", "ltv", "seed"),
+    "ltv": ("reactor", "time", "rto", "ltv"),
     "ilc_study": ("reactor", "time", "rto", "disturbance", "ilc", "seed"),
 }
 
@@ -137,7 +137,7 @@ def run_ltv(cfg: ExperimentConfig, rto: Tables) -> StageOutput:
     sim = make_simulator(cfg, plant)
     x_nom, u_nom = nominal_from_tables(plant, rto)
     model = build_ltv_model(sim, x_nom, u_nom)
-    rng = np.random.default_rng([cfg.seed, 2])
+    rng = np.random.default_rng([cfg.ltv.validation_seed, 2])  # shared by every study seed
     val = validate_ltv(
         model,
         sim,
