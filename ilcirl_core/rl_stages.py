@@ -732,6 +732,9 @@ def _episode_output(
     metrics: dict[str, float] = dict(times)
     for _, r in comp[comp["metric"].isin(["mse_T", "theta_mean", "fallbacks"])].iterrows():
         metrics[f"{r['method']}_{r['metric']}_{r['window']}"] = float(r["mean"])
+    for method, g in episodes.groupby("method", sort=False):  # informer QP events, all seeds
+        if "fallbacks" in g:
+            metrics[f"{method}_fallbacks_total"] = float(g["fallbacks"].sum())
     tables = {"episodes": episodes, "comparison": comp}
     if trajectories is not None:
         tables["trajectories"] = trajectories

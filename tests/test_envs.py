@@ -10,7 +10,7 @@ import pytest
 import torch as th
 from stable_baselines3.common.env_checker import check_env
 
-from ilcirl_core import agents, envs, stages
+from ilcirl_core import agents, envs, rl_stages, stages
 from ilcirl_core.config import load_config
 from ilcirl_core.disturbances import DisturbanceProcess, measure_lab, measure_online
 from ilcirl_core.ilc import HierarchicalILC
@@ -307,3 +307,75 @@ def test_evaluation_does_not_change_parameters(ctx, agent):
     after = agents.policy_state(agent)
     assert all(th.equal(before[k], after[k]) for k in before)
     assert opt_before == [g["lr"] for g in agent.policy.optimizer.param_groups]
+
+
+def test_theta_episode_fixes_the_eq44_schedule(ctx, agent):
+    K = 4
+    for k_fixed in (0, 2, K):
+        env = make(ctx, "fusion", seed=6, K=K, theta_episode=k_fixed)
+        obs, _ = env.reset(seed=6)
+        trunc = False
+        while not trunc:
+            act, _ = agent.predict(obs, deterministic=True)
+            obs, _, _, trunc, info = env.step(act)
+            assert env.episode == 1  # the env's own counter is not what Eq. 44 sees
+            expected = agents.theta_weight(info["a"], info["u_ilc"], k_fixed, K, 1.1)
+            assert info["theta"] == pytest.approx(expected, abs=1e-15)
+        if k_fixed == K:
+            assert info["episode_metrics"]["theta_mean"] == 0.0
+        else:
+            assert info["episode_metrics"]["theta_mean"] > 0.0
+
+
+@pytest.mark.parametrize("kind", ["fusion", "plant"])
+def test_full_cooling_forces_infeasible_qp_episode_completes_and_counts(ctx, kind):
+    """Issue 7.3: a foreign input (the agent's full cooling, θ = 0) makes the informer's QP
+    lose feasibility on the temperature bounds (the LTV prediction with the past fixed at
+    10 L/s leaves [298, 378] K); the soft constraints keep it solvable, every softened solve
+    is counted per batch, and the run goes on."""
+    kw = {"theta_override": 0.0} if kind == "fusion" else {}
+    env = make(ctx, kind, seed=3, **kw)
+    full = agents.raw_from_flow(10.0)
+    steps, fallbacks = 0, []
+    env.reset(seed=3)
+    for _ in range(2):
+        trunc = False
+        while not trunc:
+            _, r, _, trunc, info = env.step(np.array([full], np.float32))
+            steps += 1
+            assert info["u"] == 10.0 and np.isfinite(r)
+            assert 0.0 <= info["u_ilc_next"] <= 10.0 or trunc
+        fallbacks.append(info["episode_metrics"]["fallbacks"])
+        assert np.isfinite(list(info["episode_metrics"].values())).all()
+        env.reset()
+    assert steps == 2 * ctx.model.N
+    assert fallbacks[0] > 0  # the first batch: the QP needed its slack
+    assert fallbacks == [float(f) for f in env.informer.fallback_history]
+    assert [m["fallbacks"] for m in env.episode_log] == fallbacks
+    # the informer acting alone on the same realizations never needs the slack
+    alone = make(ctx, "fusion", seed=3, theta_override=1.0)
+    assert envs.run_episode(alone, None, seed=3)["fallbacks"] == 0.0
+
+
+def test_fallbacks_reach_the_evaluation_rows(ctx):
+    def full_cooling(obs):
+        return np.array([agents.raw_from_flow(10.0)])
+
+    rows = rl_stages.evaluate_modes(
+        ctx.cfg,
+        ctx.plant,
+        ctx.model,
+        ctx.sim,
+        full_cooling,
+        seed=3,
+        episodes=1,
+        modes=("agent_alone", "informer_alone"),
+        stream=envs.ONLINE_STREAM,  # the realizations of the test above
+    )
+    by_mode = {r["mode"]: r for r in rows}
+    assert by_mode["agent_alone"]["fallbacks"] > 0
+    assert by_mode["informer_alone"]["fallbacks"] == 0.0
+    with pytest.raises(ValueError, match="needs an agent"):
+        rl_stages.evaluate_modes(
+            ctx.cfg, ctx.plant, ctx.model, ctx.sim, None, seed=3, episodes=1, modes=("fused",)
+        )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -106,16 +108,108 @@ def test_online_stage_runs_K_episodes_per_seed(cfg, online):
     assert set(comp["window"]) == {"first_1", "first_10", "last_100"}
     assert (comp["n_seeds"] == 2).all()
     assert {"agent.zip", "agent_seed0.zip", "agent_seed1.zip"} == set(online.blobs)
+    assert online.metrics["ilcirl_fallbacks_total"] == ep["fallbacks"].sum()  # QP events
 
 
-def test_online_stage_reproducible_bit_for_bit(cfg, upstream, pretrain, online):
-    again = rl_stages.run_online(cfg, *upstream, pretrain.blobs)
-    cols = [c for c in online.tables["episodes"].columns if c != "wall_s"]
-    pd.testing.assert_frame_equal(online.tables["episodes"][cols], again.tables["episodes"][cols])
-    for name in ("agent_seed0.zip", "agent_seed1.zip"):
-        a = agents.policy_state(agents.load_agent(online.blobs[name]))
-        b = agents.policy_state(agents.load_agent(again.blobs[name]))
-        assert all(th.equal(a[k], b[k]) for k in a)
+def test_online_reproducible_and_unaffected_by_evaluation(cfg, upstream, pretrain, online):
+    """A rerun with an evaluation after *every* training episode trains bit for bit alike.
+
+    Only seed 1 is rerun: each seed's run is seeded on its own (``make_ppo`` reseeds).
+    """
+    assert cfg.online.eval_every == 3  # the fixture evaluates at 0, 3, 5 only
+    dense = rl_stages.with_online(cfg, eval_every=1, seeds=(1,))
+    again = rl_stages.run_online(dense, *upstream, pretrain.blobs)
+    ep = online.tables["episodes"]
+    cols = [c for c in ep.columns if c != "wall_s"]
+    pd.testing.assert_frame_equal(
+        ep.loc[ep["seed"] == 1, cols].reset_index(drop=True), again.tables["episodes"][cols]
+    )
+    a = agents.policy_state(agents.load_agent(online.blobs["agent_seed1.zip"]))
+    b = agents.policy_state(agents.load_agent(again.blobs["agent_seed1.zip"]))
+    assert all(th.equal(a[k], b[k]) for k in a)
+    ev_sparse = online.tables["evaluation"]
+    ev_sparse = ev_sparse[ev_sparse["seed"] == 1]
+    ev_dense = again.tables["evaluation"]
+    assert sorted(set(ev_dense["train_episode"])) == [0, 1, 2, 3, 4, 5]
+    common = ev_dense[ev_dense["train_episode"].isin([0, 3, 5])].reset_index(drop=True)
+    pd.testing.assert_frame_equal(ev_sparse.reset_index(drop=True), common)
+
+
+def test_online_evaluation_table_and_series(cfg, online):
+    ev = online.tables["evaluation"]
+    K, n = cfg.online.episodes, cfg.online.eval_episodes
+    assert rl_stages.eval_points(K, cfg.online.eval_every) == [0, 3, 5]
+    assert len(ev) == 2 * 3 * len(rl_stages.EVAL_MODES)  # seeds x points x modes
+    assert (ev["eval_episodes"] == n).all()
+    assert set(ev["mode"]) == set(rl_stages.EVAL_MODES)
+    raw = online.tables["evaluation_episodes"]
+    assert len(raw) == len(ev) * n
+    assert np.isfinite(ev[[*rl_stages.EVAL_METRICS, "fallbacks_sum"]].to_numpy()).all()
+    for _, g in ev.groupby("seed"):
+        m = {(r.train_episode, r.mode): r for r in g.itertuples()}
+        assert m[(0, "agent_alone")].theta_mean == 0.0
+        assert m[(0, "informer_alone")].theta_mean == 1.0
+        assert 0.0 < m[(0, "fused")].theta_mean < 1.0  # k = 0: the schedule factor is 1
+        # after k = K the fusion gives the agent full authority: fused is the agent alone
+        assert m[(K, "fused")].theta_mean == 0.0
+        assert m[(K, "fused")].mse_T == m[(K, "agent_alone")].mse_T
+        # the informer alone does not depend on the agent: the same at every point
+        inf = g[g["mode"] == "informer_alone"]
+        assert inf["mse_T"].nunique() == 1 and inf["fallbacks_sum"].nunique() == 1
+        # the agent changed between the first and the last evaluation
+        assert m[(0, "agent_alone")].mse_T != m[(K, "agent_alone")].mse_T
+    # held-out: the evaluation realizations are not the training ones
+    ep = online.tables["episodes"]
+    first_train = ep[(ep["seed"] == 0) & (ep["episode"] == 1)]["mse_T"].iloc[0]
+    first_eval = raw[(raw["seed"] == 0) & (raw["mode"] == "informer_alone")]["mse_T"].iloc[0]
+    assert first_eval != first_train
+    ser = online.series
+    for mode in rl_stages.EVAL_MODES:
+        for metric in rl_stages.EVAL_SERIES_METRICS:
+            sub = ser[ser["metric"] == f"eval/ilcirl/{mode}/seed1/{metric}"]
+            assert list(sub["step"]) == [0, 3, 5], (mode, metric)
+    assert "ilcirl_eval_agent_alone_mse_T_end" in online.metrics
+    assert online.metrics["ilcirl_eval_agent_alone_mse_T_end"] == pytest.approx(
+        ev.loc[(ev["mode"] == "agent_alone") & (ev["train_episode"] == K), "mse_T"].mean()
+    )
+
+
+def test_evaluation_leaves_agent_and_training_env_untouched(cfg, upstream, pretrain):
+    plant = stages.model_plant(cfg)
+    model = stages.ltv_from_tables(plant, *upstream)
+    sim = stages.make_simulator(cfg, stages.true_plant(cfg))
+    env = envs.OnlineFusionEnv(cfg, model, plant, sim, seed=4, K=5)
+    agent = agents.make_ppo(cfg, env, 4, log_std_init=-1.0)
+    agent.policy.load_state_dict(agents.load_agent(pretrain.blobs["agent.zip"]).policy.state_dict())
+    agent.learn(cfg.ppo.n_steps)  # one rollout and one PPO update: Adam moments exist
+    pol = agents.policy_state(agent)
+    opt = copy.deepcopy(agent.policy.optimizer.state_dict())
+    counters = (agent.num_timesteps, agent._n_updates, env.episode, env._t, env.informer.batch)
+    x_hat = env.informer.x_hat.copy()
+    rng_state = copy.deepcopy(env.dist.rng.bit_generator.state)
+    torch_rng = th.get_rng_state().clone()
+    last_obs = agent._last_obs.copy()
+    ev = rl_stages.TrainingEvaluator(cfg, plant, model, sim, agent, method="m", seed=4, K=5)
+    ev(0)
+    ev(3)
+    assert len(ev.rows) == 2 * len(rl_stages.EVAL_MODES) * cfg.online.eval_episodes
+    after = agents.policy_state(agent)
+    assert all(th.equal(pol[k], after[k]) for k in pol)
+    opt_after = agent.policy.optimizer.state_dict()
+    for pid, st in opt["state"].items():
+        for key, val in st.items():
+            assert th.equal(val, opt_after["state"][pid][key])
+    assert counters == (
+        agent.num_timesteps,
+        agent._n_updates,
+        env.episode,
+        env._t,
+        env.informer.batch,
+    )
+    np.testing.assert_array_equal(x_hat, env.informer.x_hat)
+    assert env.dist.rng.bit_generator.state == rng_state
+    assert th.equal(torch_rng, th.get_rng_state())  # deterministic actions: no sampling
+    np.testing.assert_array_equal(last_obs, agent._last_obs)
 
 
 def test_online_agent_starts_from_pretrained_weights(cfg, pretrain, online):
@@ -163,6 +257,70 @@ def test_baseline_same_realizations_and_comparison(cfg, upstream, online):
     rows = rl_stages.run_informer_alone(cfg, plant, model, sim, seed=1, episodes=2)
     ref = ep[(ep["method"] == "informer") & (ep["seed"] == 1)].head(2)
     np.testing.assert_array_equal(ref["mse_T"].to_numpy(), [r["mse_T"] for r in rows])
+    # evaluation: plain PPO alone and the informer reference, at the same points and on
+    # the same held-out realizations as IL-CIRL's evaluation
+    ev = out.tables["evaluation"]
+    assert set(ev["method"]) == {"ilcirl", "ppo"}
+    assert set(ev.loc[ev["method"] == "ppo", "mode"]) == {"agent_alone", "informer_alone"}
+    assert sorted(set(ev.loc[ev["method"] == "ppo", "train_episode"])) == [0, 3, 5]
+    key = ["seed", "train_episode"]
+    inf_ppo = ev[(ev["method"] == "ppo") & (ev["mode"] == "informer_alone")].set_index(key)
+    inf_il = ev[(ev["method"] == "ilcirl") & (ev["mode"] == "informer_alone")].set_index(key)
+    cols = ["mse_T", "CB_final", "econ_cost", "fallbacks_sum"]
+    pd.testing.assert_frame_equal(inf_ppo[cols], inf_il.loc[inf_ppo.index, cols])
+    assert any(m.startswith("eval/ppo/agent_alone/seed0/") for m in out.series["metric"])
+
+
+def test_exploration_study_runs_stage5_per_value(cfg, upstream, pretrain, online):
+    one = rl_stages.with_online(cfg, seeds=(0,))
+    values = [cfg.online.log_std_init, 0.5]
+    out = rl_stages.run_exploration_study(one, *upstream, pretrain.blobs, values)
+    study = out.tables["study"].set_index("log_std_init")
+    assert list(study.index) == values and (study["n_seeds"] == 1).all()
+    for c in (
+        "train_mse_T_first_10",
+        "train_mse_T_last_100",
+        "eval_agent_alone_mse_T_end",
+        "eval_informer_alone_mse_T_end",
+        "train_fallbacks_sum",
+        "eval_agent_alone_fallbacks_sum_end",
+    ):
+        assert np.isfinite(study[c]).all(), c
+    # the value equal to the config's is exactly stage 5 with that config (same seed)
+    ep = out.tables["episodes"]
+    mine = ep[ep["log_std_init"] == cfg.online.log_std_init].drop(columns="log_std_init")
+    ref = online.tables["episodes"]
+    ref = ref[ref["seed"] == 0]
+    cols = [c for c in ref.columns if c != "wall_s"]
+    pd.testing.assert_frame_equal(
+        mine[cols].reset_index(drop=True), ref[cols].reset_index(drop=True)
+    )
+    # the spread reaches the plant: a wider policy imitates worse in training
+    im = ep.groupby("log_std_init")["imitation_mean"].mean()
+    assert im[0.5] > 2 * im[cfg.online.log_std_init]
+    # the informer alone is the same reference for every value
+    assert study["eval_informer_alone_mse_T_end"].nunique() == 1
+    assert set(out.blobs) == {f"agent_logstd{v:g}_seed0.zip" for v in values}
+    assert out.tables["study_seeds"].shape[0] == len(values)
+
+
+def test_compare_agent_vs_informer_on_held_out_batches(cfg, upstream, online):
+    df = rl_stages.compare_agent_vs_informer(cfg, *upstream, online.blobs["agent.zip"], 2, [0, 1])
+    assert len(df) == 2 * 2 * 2  # seeds x modes x episodes
+    assert set(df["mode"]) == {"agent_alone", "informer_alone"}
+    assert (df.loc[df["mode"] == "agent_alone", "theta_mean"] == 0.0).all()
+    # the test stream is held out from the training-time evaluation stream
+    ev = online.tables["evaluation_episodes"]
+    inf_eval = ev[(ev["seed"] == 0) & (ev["mode"] == "informer_alone")]["mse_T"].iloc[0]
+    inf_test = df[(df["seed"] == 0) & (df["mode"] == "informer_alone")]["mse_T"].iloc[0]
+    assert inf_eval != inf_test
+    # model mismatch changes the true plant only: same agent, same realizations, other result
+    mis = load_config("configs/quick.yaml", ["disturbance.kinetics_scale=1.05"])
+    df2 = rl_stages.compare_agent_vs_informer(mis, *upstream, online.blobs["agent.zip"], 1, [0])
+    a = df[(df["seed"] == 0) & (df["eval_episode"] == 1)].set_index("mode")
+    b = df2.set_index("mode")
+    assert b.loc["informer_alone", "CB_final"] != a.loc["informer_alone", "CB_final"]
+    assert b.loc["agent_alone", "mse_T"] != a.loc["agent_alone", "mse_T"]
 
 
 def test_window_stats_hand_computed():
