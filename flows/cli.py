@@ -3,6 +3,7 @@
 Commands (``ilcirl <command> --help`` for each)::
 
     ilcirl run    --config configs/quick.yaml [--set ilc.batches=20] [--only S] [--refresh S]
+                  [--until S]
     ilcirl status --config configs/quick.yaml [--set ...]
     ilcirl serve  --config configs/paper.yaml --cron "0 2 * * *"   (needs `prefect server start`)
     ilcirl ui     [--port 5000]                                    (MLflow UI on 127.0.0.1)
@@ -74,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.add_argument("--only", choices=stages, help="run only this stage (upstream must be cached)")
     p.add_argument("--refresh", choices=stages, help="recompute this stage and all after it")
+    p.add_argument("--until", choices=stages, help="stop after this stage")
 
     p = sub.add_parser(
         "status",
@@ -193,7 +195,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from flows.pipeline import pipeline
 
     result = pipeline(
-        config_path=str(path), overrides=list(args.overrides), only=args.only, refresh=args.refresh
+        config_path=str(path),
+        overrides=list(args.overrides),
+        only=args.only,
+        refresh=args.refresh,
+        until=args.until,
     )
     print(f"\nconfig {cfg.name!r} ({path}), hash {result['config_hash']}")
     print(f"{'stage':<12}{'state':<12}{'key':<15}")

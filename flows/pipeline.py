@@ -79,24 +79,31 @@ def load_stages(names: Sequence[str] = PIPELINE) -> list[Stage]:
     return stages
 
 
-def plan(names: Sequence[str], only: str | None, refresh: str | None) -> dict[str, Action]:
+def plan(
+    names: Sequence[str],
+    only: str | None = None,
+    refresh: str | None = None,
+    until: str | None = None,
+) -> dict[str, Action]:
     """What each stage does: ``run`` (cache allowed), ``refresh`` (recompute) or ``skip``.
 
     ``only`` runs that one stage (the others are looked up, never computed); ``refresh``
-    recomputes that stage and every stage after it.
+    recomputes that stage and every stage after it; ``until`` stops after that stage (the
+    later ones are skipped).
 
     Raises
     ------
     PipelineError
-        If ``only`` or ``refresh`` is not a stage name.
+        If ``only``, ``refresh`` or ``until`` is not a stage name.
     """
-    for flag, value in (("--only", only), ("--refresh", refresh)):
+    for flag, value in (("--only", only), ("--refresh", refresh), ("--until", until)):
         if value is not None and value not in names:
             raise PipelineError(f"{flag} {value!r} is not a stage; stages are {list(names)}")
     first_refresh = names.index(refresh) if refresh is not None else len(names)
+    last = names.index(until) if until is not None else len(names) - 1
     actions: dict[str, Action] = {}
     for i, name in enumerate(names):
-        if only is not None and name != only:
+        if (only is not None and name != only) or i > last:
             actions[name] = "skip"
         else:
             actions[name] = "refresh" if i >= first_refresh else "run"
@@ -127,6 +134,7 @@ def pipeline(
     overrides: list[str] | None = None,
     only: str | None = None,
     refresh: str | None = None,
+    until: str | None = None,
 ) -> dict[str, Any]:
     """Run the pipeline's stages for one config (cached stages are read, not recomputed).
 
@@ -140,6 +148,8 @@ def pipeline(
         Run only this stage (its upstream artifacts must be in the store).
     refresh
         Recompute this stage and all stages after it.
+    until
+        Stop after this stage.
 
     Returns
     -------
@@ -151,7 +161,7 @@ def pipeline(
     logger = get_run_logger()
     cfg = load_config(resolve_config_path(config_path), list(overrides or []))
     stages = load_stages()
-    actions = plan([s.spec.name for s in stages], only, refresh)
+    actions = plan([s.spec.name for s in stages], only, refresh, until)
     keys = stage_keys(stages, cfg)
     store = default_store()
     tracker = Tracker()

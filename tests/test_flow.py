@@ -53,6 +53,8 @@ def test_plan_only_and_refresh() -> None:
     assert plan(names, None, "b") == {"a": "run", "b": "refresh", "c": "refresh"}
     assert plan(names, "b", None) == {"a": "skip", "b": "run", "c": "skip"}
     assert plan(names, "c", "a") == {"a": "skip", "b": "skip", "c": "refresh"}
+    assert plan(names, until="b") == {"a": "run", "b": "run", "c": "skip"}
+    assert plan(names, refresh="a", until="a") == {"a": "refresh", "b": "skip", "c": "skip"}
     with pytest.raises(PipelineError, match=r"--only 'x' is not a stage; stages are \['a'"):
         plan(names, "x", None)
 
@@ -103,11 +105,13 @@ def test_pipeline_twice_then_all_cached_and_tracked(
 
 
 @pytest.mark.flow
-def test_refresh_and_only(prefect_harness: None, flow_env: Settings) -> None:
-    pipeline(config_path=str(QUICK))  # cached after the test above, computed if run alone
-    refreshed = pipeline(config_path=str(QUICK), refresh="ltv")
+def test_refresh_only_and_until(prefect_harness: None, flow_env: Settings) -> None:
+    later = PIPELINE[2:]  # stages after ltv: skipped by until="ltv"
+    pipeline(config_path=str(QUICK), until="ltv")  # cached after the test above
+    refreshed = pipeline(config_path=str(QUICK), refresh="ltv", until="ltv")
     assert refreshed["stages"]["rto"]["state"] in ("Cached", "FromStore")
     assert refreshed["stages"]["ltv"]["state"] == "Recomputed"
+    assert [refreshed["stages"][s]["state"] for s in later] == ["Skipped"] * len(later)
     only = pipeline(config_path=str(QUICK), only="ltv")
     assert only["stages"]["rto"]["state"] == "Skipped"
     assert only["stages"]["ltv"]["state"] == "Cached"
@@ -136,13 +140,16 @@ def test_scheduled_deployment_has_the_requested_cron(prefect_harness: None) -> N
 
 @pytest.mark.slow
 def test_two_processes_one_data_folder(tmp_path: Path) -> None:
+    """Both runs succeed, each stage is computed once, the store verifies (stages up to ltv:
+    the locking does not depend on which stages run, and this keeps the test short)."""
+    stages = ("rto", "ltv")
     env = {
         k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_", "MLFLOW_"))
     }
     env["ILCIRL_DATA_DIR"] = str(tmp_path / "data")
     procs = [
         subprocess.Popen(
-            [str(ILCIRL), "run", "--config", str(QUICK)],
+            [str(ILCIRL), "run", "--config", str(QUICK), "--until", stages[-1]],
             cwd=tmp_path,
             env=env,
             stdout=subprocess.PIPE,
@@ -156,7 +163,7 @@ def test_two_processes_one_data_folder(tmp_path: Path) -> None:
         assert p.returncode == 0, out[-3000:]
     logs = "\n".join(outputs).splitlines()
     store = ArtifactStore(tmp_path / "data" / "artifacts")
-    for stage in PIPELINE:
+    for stage in stages:
         computed = [ln for ln in logs if f" {stage} [" in ln and "not in store, computing" in ln]
         assert len(computed) == 1, computed  # one computation per stage across both runs
         keys = store.keys(stage)
@@ -169,4 +176,4 @@ def test_two_processes_one_data_folder(tmp_path: Path) -> None:
     parents = client.search_runs([exp_id], "tags.kind = 'pipeline'")
     assert [p.info.status for p in parents] == ["FINISHED", "FINISHED"]
     for p in parents:
-        assert set(_children(client, exp_id, p.info.run_id)) == set(PIPELINE)
+        assert set(_children(client, exp_id, p.info.run_id)) == set(stages)

@@ -105,7 +105,7 @@ def test_ltv_computes_then_hits_with_identical_manifest(
         (rto.SPEC, "reactor.V=1100", "seed=3"),
         (rto.SPEC, "time.rk4_substeps=10", "disturbance.kinetics_scale=1.1"),
         (ltv.SPEC, "ltv.sigma_u=0.2", "ilc.batches=20"),
-        (ltv.SPEC, "seed=3", "ppo.n_epochs=3"),
+        (ltv.SPEC, "ltv.validation_seed=3", "seed=3"),
     ],
 )
 def test_key_follows_read_fields_only(
