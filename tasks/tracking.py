@@ -187,7 +187,9 @@ class Tracker:
         self.client.log_dict(run_id, dict(config), "config.json")
         return run_id
 
-    def finish(self, run_id: str, status: str = "FINISHED", tags: Mapping[str, str] | None = None):
+    def finish(
+        self, run_id: str, status: str = "FINISHED", tags: Mapping[str, str] | None = None
+    ) -> None:
         """Close a run (``FINISHED`` or ``FAILED``), optionally adding tags first."""
         if tags:
             self._log_batch(run_id, tags=dict(tags))
