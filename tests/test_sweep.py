@@ -1,0 +1,119 @@
+"""The sweep flow: a 2-seed × 2-scenario grid on a local Dask cluster of 2 workers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from flows.pipeline import load_stages, stage_keys
+from flows.sweep import SweepError, branch_configs, run_sweep, summarize
+from tasks._stage import default_store
+from tasks.settings import get_settings
+from tests.conftest import QUICK
+
+SMALL = ("ilc.batches=4", "pretrain.episodes=2", "pretrain.bc_batches=3", "online.episodes=4")
+
+
+def test_bad_grid_fails_before_any_compute():
+    with pytest.raises(SweepError, match=r"unknown scenario\(s\) \['nope'\]"):
+        branch_configs(str(QUICK), ["paper", "nope"], [0])
+    with pytest.raises(SweepError, match="at least one seed"):
+        branch_configs(str(QUICK), ["paper"], [])
+
+
+def test_branches_differ_only_where_the_scenario_says():
+    b = {
+        (x.scenario, x.seed): x.cfg
+        for x in branch_configs(str(QUICK), ["paper", "mismatch", "stationary"], [0, 3])
+    }
+    assert b[("mismatch", 0)].disturbance.kinetics_scale == 1.05
+    assert b[("stationary", 3)].disturbance.random_walk is False
+    assert b[("paper", 3)].seed == 3 and b[("paper", 3)].online.seeds == (3,)
+    # the shared stages have one key for every branch
+    stages = load_stages()
+    keys = {k: stage_keys(stages, c) for k, c in b.items()}
+    assert len({v["rto"] for v in keys.values()}) == 1
+    assert len({v["ltv"] for v in keys.values()}) == 1
+    assert len({v["ilc_study"] for v in keys.values()}) == len(b)
+
+
+def test_summary_statistics_are_over_seeds():
+    rows = pd.DataFrame(
+        {
+            "scenario": "s",
+            "seed": [0, 1, 2, 3],
+            "method": "m",
+            "metric": "mse_T",
+            "window": "last_100",
+            "value": [4.0, 1.0, 3.0, 2.0],
+        }
+    )
+    s = summarize(rows).iloc[0]
+    assert (s["median"], s["min"], s["max"], s["n_seeds"]) == (2.5, 1.0, 4.0, 4)
+    assert s["iqr"] == pytest.approx(
+        np.quantile([1, 2, 3, 4], 0.75) - np.quantile([1, 2, 3, 4], 0.25)
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.flow
+def test_sweep_on_two_dask_workers(
+    prefect_harness, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    monkeypatch.setenv("ILCIRL_ARTIFACT_ROOT", str(tmp_path / "artifacts"))
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    monkeypatch.setenv("ILCIRL_MLFLOW_ARTIFACTS", str(tmp_path / "mlruns"))
+    scenarios, seeds = ["paper", "stationary"], [0, 1]
+    res = run_sweep(str(QUICK), scenarios, seeds, overrides=SMALL, workers=2)
+    out = Path(res["output"])
+    summary = pd.read_parquet(out / "summary.parquet")
+    store = default_store()
+    # the shared stages were computed once for the four branches
+    assert len(store.keys("rto")) == 1 and len(store.keys("ltv")) == 1
+    assert len(store.keys("compare")) == 4
+    # the summary agrees with the per-run artifacts it was built from
+    stages = load_stages()
+    for sc in scenarios:
+        vals = []
+        for b in branch_configs(str(QUICK), [sc], seeds, SMALL):
+            key = stage_keys(stages, b.cfg)["compare"]
+            found = store.lookup("compare", key)
+            assert found.status == "hit"
+            comp = store.load_tables(found.manifest)["comparison"]
+            row = comp[
+                (comp["method"] == "ilcirl")
+                & (comp["metric"] == "mse_T")
+                & (comp["window"] == "last_100")
+            ]
+            vals.append(float(row["mean"].iloc[0]))
+        got = summary[
+            (summary["scenario"] == sc)
+            & (summary["method"] == "ilcirl")
+            & (summary["metric"] == "mse_T")
+            & (summary["window"] == "last_100")
+        ]
+        assert got["median"].iloc[0] == pytest.approx(float(np.median(vals)), rel=1e-12)
+        assert got["min"].iloc[0] == pytest.approx(min(vals), rel=1e-12)
+        assert got["max"].iloc[0] == pytest.approx(max(vals), rel=1e-12)
+        assert int(got["n_seeds"].iloc[0]) == 2
+    assert sorted(p.name for p in (out / "figures").glob("*.png")) == [
+        "mse_T_paper.png",
+        "mse_T_stationary.png",
+    ]
+    # MLflow: one sweep parent with an ilc_study and a compare child per branch
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(get_settings().mlflow_tracking_uri)
+    exp = client.get_experiment_by_name(get_settings().experiment)
+    parent = client.get_run(res["mlflow_run_id"])
+    assert parent.data.tags["kind"] == "sweep"
+    children = client.search_runs(
+        [exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'"
+    )
+    assert len(children) == 8
+    assert {c.data.tags["branch"] for c in children} == {
+        f"{sc}/seed{s}" for sc in scenarios for s in seeds
+    }
