@@ -7,6 +7,9 @@ Commands (``ilcirl <command> --help`` for each)::
     ilcirl status --config configs/quick.yaml [--set ...]
     ilcirl serve  --config configs/paper.yaml --cron "0 2 * * *"   (needs `prefect server start`)
     ilcirl ui     [--port 5000]                                    (MLflow UI on 127.0.0.1)
+    ilcirl report RUN                  (HTML report of a run id or config, from the store)
+    ilcirl sweep  --config configs/paper.yaml --seeds 0 1 2 --scenarios paper mismatch
+                  [--workers 2 | --address tcp://host:8786]
 
 State goes under the repository's ``data/`` (see ``tasks/settings.py`` for the environment
 variables that move it); the commands work from any working directory.
@@ -107,6 +110,47 @@ def build_parser() -> argparse.ArgumentParser:
         "to 127.0.0.1. With MLFLOW_TRACKING_URI pointing at a server, print its address.",
     )
     p.add_argument("--port", type=int, default=5000, help="port (default 5000)")
+
+    p = sub.add_parser(
+        "report",
+        help="write the HTML report of a pipeline run from its stored artifacts",
+        description="Regenerate the self-contained HTML report of a pipeline run (its MLflow "
+        "parent run id, or a unique prefix, as printed by `ilcirl run`) or of a config file, "
+        "from the artifact store only: nothing is recomputed.",
+    )
+    p.add_argument("run", help="MLflow pipeline run id (or prefix), or a config YAML path")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="overrides when RUN is a config",
+    )
+    p.add_argument("--out", type=Path, default=None, help="output file (default data/reports/)")
+
+    from flows.sweep import SCENARIOS
+
+    p = sub.add_parser(
+        "sweep",
+        help="run the pipeline over seeds x scenarios on a Dask cluster",
+        description="Run every (scenario, seed) branch through Prefect on a Dask task runner "
+        "(a local cluster, or an existing scheduler with --address). Shared stages (rto, ltv) "
+        "are computed once. Writes data/sweeps/<key>/ (summary.parquet/.md: median, IQR, min, "
+        "max over seeds; figures) and logs a parent MLflow run.",
+    )
+    _add_config_args(p)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="seeds (default 0 1)")
+    p.add_argument(
+        "--scenarios",
+        nargs="+",
+        default=["paper"],
+        choices=sorted(SCENARIOS),
+        help="scenarios (default paper)",
+    )
+    p.add_argument("--workers", type=int, default=2, help="local Dask workers (default 2)")
+    p.add_argument("--address", default=None, help="existing Dask scheduler, tcp://host:port")
+    p.add_argument("--no-track", action="store_true", help="do not log to MLflow")
     return parser
 
 
@@ -287,7 +331,46 @@ def cmd_ui(args: argparse.Namespace) -> int:
     return subprocess.call(ui_command(args.port))
 
 
-COMMANDS = {"run": cmd_run, "status": cmd_status, "serve": cmd_serve, "ui": cmd_ui}
+def cmd_report(args: argparse.Namespace) -> int:
+    """``ilcirl report RUN``: the HTML report from stored artifacts (nothing recomputed)."""
+    from flows.report import build_report
+
+    page = build_report(args.run, list(args.overrides), args.out)
+    print(f"report written: {page}")
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``ilcirl sweep``: seeds x scenarios through Prefect on Dask, summarized over seeds."""
+    from flows.sweep import run_sweep
+
+    if args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: must be at least 1")
+    t0 = time.perf_counter()
+    res = run_sweep(
+        args.config,
+        args.scenarios,
+        args.seeds,
+        list(args.overrides),
+        address=args.address,
+        workers=args.workers,
+        track=not args.no_track,
+    )
+    print(f"sweep {res['key']}: {res['output']} (summary.md, summary.parquet, figures/)")
+    if res["mlflow_run_id"]:
+        print(f"MLflow sweep run {res['mlflow_run_id']}")
+    print(f"wall time {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+COMMANDS = {
+    "run": cmd_run,
+    "status": cmd_status,
+    "serve": cmd_serve,
+    "ui": cmd_ui,
+    "report": cmd_report,
+    "sweep": cmd_sweep,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -309,9 +392,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except Exception as err:
         from flows.pipeline import PipelineError
+        from flows.report import ReportError
         from tasks.tracking import TrackingError
 
-        if isinstance(err, TrackingError | PipelineError | ValueError):
+        if isinstance(err, TrackingError | PipelineError | ReportError | ValueError):
             print(f"ilcirl {args.command}: {err}", file=sys.stderr)
             return 2
         traceback.print_exc()

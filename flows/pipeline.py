@@ -220,6 +220,14 @@ def pipeline(
         tracker.finish(parent, "FAILED")
         raise
     ran = [n for n, r in report.items() if r["source"] in ("computed", "recomputed")]
+    try:  # the run report: built from the stored artifacts, logged with the parent run
+        from flows.report import build_report
+
+        page = build_report(parent)
+        tracker.client.log_artifact(parent, str(page))
+        logger.info("run report: %s", page)
+    except Exception as err:  # a report problem must not fail a finished pipeline
+        logger.warning("run report not written: %s: %s", type(err).__name__, err)
     tracker.finish(
         parent,
         "FINISHED",
