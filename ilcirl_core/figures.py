@@ -21,6 +21,8 @@ LABELS = {
     "F": ("cooling-water flow F", "L/s"),
     "theta": ("fusion weight θ", "–"),
     "a": ("agent action a", "L/s"),
+    "u": ("applied cooling-water flow u", "L/s"),
+    "u_ilc": ("informer flow u_ILC", "L/s"),
 }
 
 

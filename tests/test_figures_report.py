@@ -1,0 +1,139 @@
+"""Figures (Figs. 4-16) on tiny stage outputs, and the run report from stored artifacts."""
+
+from __future__ import annotations
+
+import io
+import re
+from pathlib import Path
+
+import pytest
+from matplotlib.figure import Figure
+
+from ilcirl_core import figures, stages
+from ilcirl_core.compare import run_compare
+from tasks._stage import run_stage
+from tasks.store import ArtifactStore
+from tests.conftest import QUICK
+from tests.helpers import config
+
+TINY = (
+    "ilc.batches=3",
+    "pretrain.episodes=2",
+    "pretrain.bc_batches=2",
+    "pretrain.bc_epochs=5",
+    "online.episodes=3",
+)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """Every stage's output on a tiny quick-config run (core functions only)."""
+    from ilcirl_core.rl_stages import run_baseline, run_online, run_pretrain
+
+    cfg = config("quick", TINY)
+    rto = stages.run_rto(cfg)
+    ltv = stages.run_ltv(cfg, rto.tables)
+    ilc = stages.run_ilc_study(cfg, rto.tables, ltv.tables)
+    pre = run_pretrain(cfg, rto.tables, ltv.tables)
+    onl = run_online(cfg, rto.tables, ltv.tables, pre.blobs)
+    base = run_baseline(cfg, rto.tables, ltv.tables)
+    for out in (pre, onl, base):
+        out.tables["nominal"] = rto.tables["trajectory"]
+    return {
+        "ilc": ilc,
+        "pretrain": pre,
+        "online": onl,
+        "baseline": base,
+        "compare": run_compare(onl.tables, base.tables),
+    }
+
+
+def _png(fig: Figure) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=50)
+    return buf.getvalue()
+
+
+def _labels(fig: Figure) -> set[str]:
+    out = set()
+    for ax in fig.axes:
+        out |= {ax.get_xlabel(), ax.get_ylabel()}
+        if hasattr(ax, "get_zlabel"):
+            out.add(ax.get_zlabel())
+    return out
+
+
+def test_ilc_figures_have_axes_units_and_reference(tiny):
+    figs = figures.ilc_study_figures(tiny["ilc"].tables)
+    assert set(figs) == {
+        "ilc_C_A_3d",
+        "ilc_C_B_3d",
+        "ilc_T_3d",
+        "ilc_T_J_3d",
+        "ilc_F_3d",
+        "ilc_mse_T",
+        "ilc_cost",
+    }
+    T = figs["ilc_T_3d"]
+    assert {"time (min)", "batch", "reactor temperature T (K)"} <= _labels(T)
+    ax = T.axes[0]
+    # one line per batch + the reference (twice) + the two bound rectangles
+    assert len(ax.lines) == 3 + 2 + 2
+    assert "reference" in [t.get_text() for t in ax.get_legend().get_texts()]
+    assert {"batch", "MSE of T (K²)"} <= _labels(figs["ilc_mse_T"])
+    for fig in figs.values():
+        assert _png(fig)[:8] == b"\x89PNG\r\n\x1a\n" and len(_png(fig)) > 2000
+
+
+def test_rl_figures_cover_figs_9_to_16(tiny):
+    pre = figures.pretrain_figures(tiny["pretrain"].tables)
+    onl = figures.online_figures(tiny["online"].tables)
+    base = figures.baseline_figures(tiny["baseline"].tables)
+    comp = figures.comparison_figures(
+        tiny["compare"].tables["episodes"], tiny["compare"].tables.get("evaluation")
+    )
+    assert {"pretrain_T_3d", "pretrain_action_3d", "pretrain_imitation"} <= set(pre)
+    assert set(onl) == {"online_theta_3d", "online_action_3d", "online_T_3d"}
+    assert set(base) == {"ppo_action_3d", "ppo_T_3d"}
+    assert {"mse_T_comparison", "theta_per_episode"} <= set(comp)
+    assert "fusion weight θ (–)" in _labels(onl["online_theta_3d"])
+    assert "applied cooling-water flow u (L/s)" in _labels(base["ppo_action_3d"])
+    lines = comp["mse_T_comparison"].axes[0].get_legend().get_texts()
+    assert {t.get_text() for t in lines} == {"ilcirl", "ppo", "informer"}
+    for fig in (*pre.values(), *onl.values(), *base.values(), *comp.values()):
+        assert len(_png(fig)) > 2000
+
+
+def test_report_regenerates_from_artifacts_alone(tmp_path: Path, monkeypatch):
+    from flows.pipeline import load_stages
+    from flows.report import ReportError, build_report
+
+    monkeypatch.setenv("ILCIRL_ARTIFACT_ROOT", str(tmp_path / "artifacts"))
+    store = ArtifactStore(tmp_path / "artifacts")
+    cfg = config("quick", TINY)
+    manifests = {}
+    for st in load_stages():
+        up = {u: manifests[u] for u in st.spec.upstream}
+        manifests[st.spec.name] = run_stage(st.spec, cfg, up, store=store, progress=False).manifest
+    cfg_file = tmp_path / "tiny.yaml"
+    cfg_file.write_text(QUICK.read_text() + "\n")
+    overrides = list(TINY)
+    page = build_report(str(cfg_file), overrides, tmp_path / "a.html")
+
+    # with the one place that computes stages sabotaged, the report regenerates identically
+    import tasks._stage
+
+    def boom(*a, **k):
+        raise AssertionError("the report recomputed a stage")
+
+    monkeypatch.setattr(tasks._stage, "_compute_and_store", boom)
+    again = build_report(str(cfg_file), overrides, tmp_path / "b.html")
+    strip = lambda s: re.sub(r"generated [^<]* from", "", s)  # noqa: E731
+    assert strip(page.read_text()) == strip(again.read_text())
+    text = page.read_text()
+    for title in ("RTO result (Eq. 56)", "ILC convergence", "IL-CIRL vs plain PPO"):
+        assert title in text
+    assert text.count("data:image/png;base64,") >= 15
+    # nothing stored for another config: a clear error, no computation
+    with pytest.raises(ReportError, match="no stage of"):
+        build_report(str(cfg_file), ["seed=99", "rto.CB_sp=0.57"], tmp_path / "c.html")
