@@ -13,7 +13,7 @@ import numpy as np
 from ilcirl_core import stages
 from ilcirl_core.config import load_config
 from ilcirl_core.disturbances import DisturbanceProcess
-from ilcirl_core.ilc import HierarchicalILC, ILCQP
+from ilcirl_core.ilc import ILCQP, HierarchicalILC
 from ilcirl_core.ilc_study import run_batch
 
 
@@ -40,8 +40,16 @@ def main() -> None:
         if k:
             informer.start_batch()
         t0 = time.perf_counter()
-        run_batch(sim, plant, cfg.disturbance, proc.next_batch(), rng.normal(size=(40, 2)),
-                  rng.normal(size=2), controller=timed, on_end=informer.end_batch)
+        run_batch(
+            sim,
+            plant,
+            cfg.disturbance,
+            proc.next_batch(),
+            rng.normal(size=(40, 2)),
+            rng.normal(size=2),
+            controller=timed,
+            on_end=informer.end_batch,
+        )
         batch_times.append(time.perf_counter() - t0)
     t_step = float(np.median(step_times))
     # the obvious alternative: build the QP solver anew for every solve
@@ -58,8 +66,10 @@ def main() -> None:
     t_qp = (time.perf_counter() - t0) / 200
     print(f"informer step (KF update + QP + predict), median : {t_step * 1e3:8.3f} ms")
     print(f"  of which the warm QP solve alone                : {t_qp * 1e3:8.3f} ms")
-    print(f"whole batch (40 steps, plant simulation incl.)    : "
-          f"{np.median(batch_times) * 1e3:8.2f} ms")
+    print(
+        f"whole batch (40 steps, plant simulation incl.)    : "
+        f"{np.median(batch_times) * 1e3:8.2f} ms"
+    )
     print(f"QP re-built for every solve                       : {t_rebuild * 1e3:8.3f} ms")
     print(f"ratio re-build / built-once QP solve              : {t_rebuild / t_qp:8.1f}x")
 
