@@ -91,3 +91,5 @@ online:             # Algorithm 2
   reward_signal: estimate   # T in Table 3: Kalman estimate (Eq. 45)
   eval_every: 100      # deterministic evaluation episodes every 100 training episodes (+ start, end)
   eval_episodes: 5     # held-out batches per evaluation and mode (agent alone, fused, informer alone)
+exploration:        # issue 7.2: stage 5 for each post-pretraining policy log-std
+  log_stds: [-3.0, -2.0, -1.0, 0.0]

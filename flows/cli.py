@@ -7,6 +7,7 @@ Commands (``ilcirl <command> --help`` for each)::
     ilcirl status --config configs/quick.yaml [--set ...]
     ilcirl serve  --config configs/paper.yaml --cron "0 2 * * *"   (needs `prefect server start`)
     ilcirl ui     [--port 5000]                                    (MLflow UI on 127.0.0.1)
+    ilcirl explore --config configs/paper.yaml     (stage 5 per exploration.log_stds value)
     ilcirl report RUN                  (HTML report of a run id or config, from the store)
     ilcirl sweep  --config configs/paper.yaml --seeds 0 1 2 --scenarios paper mismatch
                   [--workers 2 | --address tcp://host:8786]
@@ -128,6 +129,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="overrides when RUN is a config",
     )
     p.add_argument("--out", type=Path, default=None, help="output file (default data/reports/)")
+
+    p = sub.add_parser(
+        "explore",
+        help="exploration study: online training for each exploration.log_stds value",
+        description="Run rto, ltv and pretrain (cached as in the pipeline), then stage 5 once "
+        "per value of exploration.log_stds (the policy's initial log-std after pretraining), "
+        "reporting training-time and deterministic agent-alone errors for each.",
+    )
+    _add_config_args(p)
+    p.add_argument(
+        "--refresh",
+        choices=["rto", "ltv", "pretrain", "exploration"],
+        help="recompute this stage and all after it",
+    )
 
     from flows.sweep import SCENARIOS
 
@@ -340,6 +355,25 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_explore(args: argparse.Namespace) -> int:
+    """``ilcirl explore``: the exploration study (issue 7.2) through Prefect."""
+    from flows.exploration import run_exploration
+    from tasks.tracking import Tracker
+
+    t0 = time.perf_counter()
+    path, cfg = load_cli_config(args.config, args.overrides)
+    Tracker().check()
+    ensure_prefect_api()
+    result = run_exploration(str(path), list(args.overrides), refresh=args.refresh)
+    for name, row in result["stages"].items():
+        print(f"{name:<12}{row['state']:<12}{row['key'][:12]:<15}")
+    print(
+        f"log_stds {list(cfg.exploration.log_stds)}; MLflow parent run "
+        f"{result['parent_run_id']}; wall time {time.perf_counter() - t0:.1f} s"
+    )
+    return 0
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``ilcirl sweep``: seeds x scenarios through Prefect on Dask, summarized over seeds."""
     from flows.sweep import run_sweep
@@ -370,6 +404,7 @@ COMMANDS = {
     "ui": cmd_ui,
     "report": cmd_report,
     "sweep": cmd_sweep,
+    "explore": cmd_explore,
 }
 
 

@@ -135,6 +135,7 @@ def pipeline(
     only: str | None = None,
     refresh: str | None = None,
     until: str | None = None,
+    stage_names: list[str] | None = None,
 ) -> dict[str, Any]:
     """Run the pipeline's stages for one config (cached stages are read, not recomputed).
 
@@ -150,6 +151,8 @@ def pipeline(
         Recompute this stage and all stages after it.
     until
         Stop after this stage.
+    stage_names
+        Another stage list than :data:`PIPELINE` (e.g. the exploration study's).
 
     Returns
     -------
@@ -160,7 +163,7 @@ def pipeline(
 
     logger = get_run_logger()
     cfg = load_config(resolve_config_path(config_path), list(overrides or []))
-    stages = load_stages()
+    stages = load_stages(tuple(stage_names) if stage_names else PIPELINE)
     actions = plan([s.spec.name for s in stages], only, refresh, until)
     keys = stage_keys(stages, cfg)
     store = default_store()

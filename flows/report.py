@@ -94,7 +94,7 @@ def stages_from_run(run_id: str) -> tuple[dict[str, Any], list[StageEntry], str]
     by_stage = {c.data.tags.get("stage"): c for c in children}
     store = default_store()
     out = []
-    for name in PIPELINE:
+    for name in [*PIPELINE, *sorted(n for n in by_stage if n and n not in PIPELINE)]:
         c = by_stage.get(name)
         if c is None:
             out.append(StageEntry(name, "", "not run", None))

@@ -223,6 +223,16 @@ class OnlineConfig(_Frozen):
     )
 
 
+class ExplorationConfig(_Frozen):
+    """Issue 7.2: the exploration study over the post-pretraining policy log-std."""
+
+    log_stds: tuple[float, ...] = Field(
+        (-3.0, -2.0, -1.0, 0.0),
+        min_length=1,
+        description="values of online.log_std_init to compare (flows/exploration.py)",
+    )
+
+
 class ExperimentConfig(_Frozen):
     """The whole study. Field groups map to the stages that read them."""
 
@@ -237,6 +247,7 @@ class ExperimentConfig(_Frozen):
     ppo: PPOConfig = PPOConfig()
     pretrain: PretrainConfig = PretrainConfig()
     online: OnlineConfig = OnlineConfig()
+    exploration: ExplorationConfig = ExplorationConfig()
 
     @property
     def dt_h(self) -> float:

@@ -337,3 +337,32 @@ def comparison_figures(
                 ylabel="MSE of T (K²)",
             )
     return figs
+
+
+def exploration_figure(per_seed: pd.DataFrame) -> Figure:
+    """Issue 7.2: training-time and agent-alone error against the initial policy log-std.
+
+    ``per_seed`` has ``log_std_init``, ``seed``, ``train_mse_T_last_100`` and
+    ``eval_agent_alone_mse_T_end`` (and optionally the informer's evaluation error).
+    """
+    fig = Figure(figsize=(7.0, 4.2), layout="constrained")
+    ax = fig.add_subplot()
+    series = [
+        ("train_mse_T_last_100", "training (stochastic), last 100 episodes"),
+        ("eval_agent_alone_mse_T_end", "agent alone (deterministic), end of training"),
+        ("eval_informer_alone_mse_T_end", "informer alone, same batches"),
+    ]
+    for col, label in series:
+        if col not in per_seed:
+            continue
+        g = per_seed.groupby("log_std_init")[col]
+        med = g.median()
+        ax.plot(med.index, med.to_numpy(), "o-", label=label)
+        ax.fill_between(med.index, g.min().to_numpy(), g.max().to_numpy(), alpha=0.2)
+    ax.set_yscale("log")
+    ax.set_xlabel("initial policy log-std (raw action units; flow std = 5·e^x L/s)")
+    ax.set_ylabel("MSE of T (K²)")
+    ax.set_title("exploration after pretraining: median and range over seeds")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return fig

@@ -1,0 +1,59 @@
+"""Study stage ``exploration`` (issue 7.2): stage 5 for a grid of post-pretraining log-stds.
+
+Not part of :data:`flows.pipeline.PIPELINE`; ``flows/exploration.py`` runs it after
+``rto``, ``ltv`` and ``pretrain`` (``ilcirl explore``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+from prefect import task
+
+from ilcirl_core.config import ExperimentConfig
+from ilcirl_core.rl_stages import RL_STAGE_READS, run_exploration_study
+from ilcirl_core.stages import Progress, StageOutput, Tables
+from tasks._stage import StageSpec, stage_state, task_options
+from tasks.store import Manifest
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+    from prefect.states import State
+
+
+def _compute(
+    cfg: ExperimentConfig, upstream: Mapping[str, Tables], progress: Progress
+) -> StageOutput:
+    blobs = upstream.blobs["pretrain"]  # type: ignore[attr-defined]
+    return run_exploration_study(
+        cfg, upstream["rto"], upstream["ltv"], blobs, cfg.exploration.log_stds, progress=progress
+    )
+
+
+def _figures(out: StageOutput) -> dict[str, Figure]:
+    from ilcirl_core.figures import exploration_figure
+
+    return {"exploration": exploration_figure(out.tables["study_seeds"])}
+
+
+SPEC = StageSpec(
+    name="exploration",
+    version=1,
+    reads=(*RL_STAGE_READS["online"], "exploration"),
+    upstream=("rto", "ltv", "pretrain"),
+    compute=_compute,
+    figures=_figures,
+    description="stage 5 per post-pretraining log-std: training and agent-alone errors",
+)
+
+
+@task(**task_options(SPEC))
+def run(
+    cfg: ExperimentConfig,
+    upstream: Mapping[str, Manifest] | None = None,
+    refresh: bool = False,
+    parent_run_id: str | None = None,
+) -> State:
+    """Prefect task of the exploration study; the result is the artifact's manifest."""
+    return stage_state(SPEC, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id)
