@@ -36,6 +36,9 @@ def data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
         (["status"], "Runs nothing"),
         (["serve"], "prefect server"),
         (["ui"], "127.0.0.1"),
+        (["report"], "nothing is recomputed"),
+        (["sweep"], "Dask"),
+        (["explore"], "exploration.log_stds"),
     ],
 )
 def test_every_command_has_help(
