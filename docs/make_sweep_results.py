@@ -1,0 +1,88 @@
+"""Turn a sweep's output folder into the Markdown tables and figures of docs/results.md.
+
+Run: ``.venv/bin/python docs/make_sweep_results.py data/sweeps/<key> > /tmp/sweep.md``
+It prints the tables and copies the sweep's figures to ``docs/figures/``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+METRICS = [
+    ("mse_T", "MSE of T (K²)"),
+    ("mse_state", "MSE of scaled state"),
+    ("CB_final", "C_B(T_f) (mol/L)"),
+    ("econ_cost", "cost Eq. 57"),
+    ("violations", "steps outside 298–378 K"),
+    ("theta_mean", "mean θ"),
+]
+WINDOWS = [("first_1", "episode 1"), ("first_10", "episodes 1–10"), ("last_100", "last 100")]
+
+
+def fmt(r: pd.Series) -> str:
+    return f"{r['median']:.3g} [{r['q25']:.3g}, {r['q75']:.3g}]"
+
+
+def main() -> None:
+    out = Path(sys.argv[1])
+    summary = pd.read_parquet(out / "summary.parquet")
+    meta = json.loads((out / "sweep.json").read_text())
+    print(
+        f"Sweep `{meta['key']}`: config `{meta['config_path']}`, overrides "
+        f"`{' '.join(meta['overrides']) or '—'}`, scenarios {meta['scenarios']}, seeds "
+        f"{meta['seeds']}; wall time {meta['wall_s'] / 60:.1f} min on 2 Dask workers.\n"
+    )
+    print("Cells: median over seeds [interquartile range].\n")
+    for sc, g in summary.groupby("scenario", sort=False):
+        print(f"### Scenario `{sc}`\n")
+        print("| metric | window | IL-CIRL | plain PPO | informer alone |")
+        print("|---|---|---|---|---|")
+        for m, label in METRICS:
+            for w, wl in WINDOWS:
+                cells = []
+                for method in ("ilcirl", "ppo", "informer"):
+                    r = g[(g.method == method) & (g.metric == m) & (g.window == w)]
+                    cells.append(fmt(r.iloc[0]) if len(r) else "–")
+                if all(c == "–" for c in cells):
+                    continue
+                print(f"| {label} | {wl} | " + " | ".join(cells) + " |")
+        ev = g[g.window == "final_eval"]
+        if len(ev):
+            print("\nDeterministic evaluation at the end of training (held-out batches):\n")
+            print("| controller | MSE of T (K²) | violations | informer fallbacks |")
+            print("|---|---|---|---|")
+            for method, h in ev.groupby("method", sort=False):
+                vals = {
+                    r["metric"]: f"{r['median']:.3g} [{r['q25']:.3g}, {r['q75']:.3g}]"
+                    for _, r in h.iterrows()
+                }
+                print(
+                    f"| {method} | {vals.get('mse_T', '–')} | {vals.get('violations', '–')} | "
+                    f"{vals.get('fallbacks', '–')} |"
+                )
+        ilc = g[g.window == "converged"]
+        if len(ilc):
+            print("\nILC study, mean of the last 10 batches:\n")
+            print("| controller | MSE of T (K²) | cost Eq. 57 | C_B(T_f) | T violations |")
+            print("|---|---|---|---|---|")
+            for method, h in ilc.groupby("method", sort=False):
+                v = {r["metric"]: f"{r['median']:.3g}" for _, r in h.iterrows()}
+                print(
+                    f"| {method} | {v.get('mse_T', '–')} | {v.get('cost', '–')} | "
+                    f"{v.get('CB_final', '–')} | {v.get('T_violations', '–')} |"
+                )
+        print()
+    dest = Path(__file__).resolve().parent / "figures"
+    dest.mkdir(exist_ok=True)
+    for png in sorted((out / "figures").glob("*.png")):
+        shutil.copy(png, dest / f"sweep_{png.name}")
+        print(f"![{png.stem}](figures/sweep_{png.name})\n")
+
+
+if __name__ == "__main__":
+    main()
