@@ -195,13 +195,30 @@ class PretrainConfig(_Frozen):
 
 
 class OnlineConfig(_Frozen):
-    """Stage 5 (Algorithm 2) and stage 6: online training, same K for the baseline."""
+    """Stage 5 (Algorithm 2) and stage 6: online training, same K for the baseline.
+
+    ``log_std_init`` (default −3, raw action units: a flow std of ``5·e^−3 ≈ 0.25`` L/s)
+    is the Gaussian policy's log-std when online training starts; behaviour cloning fits
+    the mean only, so this is a free choice. The exploration study of issue 7.2
+    (``docs/handover.md``, paper config, K = 1000, BC pretraining, seeds 0 and 1, nominal
+    plant and ``kinetics_scale = 1.05``) supports the smallest value tested: the
+    training-time MSE of T over the last 100 episodes grows with the spread (nominal:
+    2.4, 4.2, 14.3, 92 K² for −3, −2, −1, 0), because as θ of Eq. 44 goes to 0 the noisy
+    agent drives the plant; the deterministic agent-alone error after K episodes does not
+    separate −3, −2 and −1 within the seed spread (3.5-4.8 K² nominal, 4.1-7.1 K² under
+    mismatch) and is two orders of magnitude worse at 0 (185 K²). Values below −3 were
+    not tested.
+    """
 
     episodes: int = Field(1000, ge=1, description="K, total online episodes")
     alpha: float = Field(10.0, ge=0, description="weight of the imitation penalty")
     beta: float = Field(0.1, ge=0, description="weight of the discrete reward r_d")
     theta_gain: float = Field(1.1, gt=0, description="1.1 in Eq. 44")
-    log_std_init: float = Field(-1.0, le=2, description="policy log-std at online start")
+    log_std_init: float = Field(
+        -3.0,
+        le=2,
+        description="policy log-std at online start (raw units; see the class docstring)",
+    )
     baseline_tracking_weight: float = Field(
         1.0, ge=0, description="weight of -(T - T_ref)^2 in the PPO baseline reward"
     )
