@@ -101,6 +101,60 @@ def run(args: argparse.Namespace) -> None:
     (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
 
 
+def _setup(args: argparse.Namespace, extra: tuple[str, ...] = ()):
+    """``(cfg, rto, ltv, pretrain output, out folder)`` of a scenario (pretraining rerun:
+    it is seeded and does not depend on ``kinetics_scale``, so it equals ``run``'s)."""
+    out = Path(args.out) / scenario_name(args.kinetics_scale)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = ",".join(str(s) for s in args.seeds)
+    overrides = [
+        f"disturbance.kinetics_scale={args.kinetics_scale}",
+        f"online.seeds=[{seeds}]",
+        *extra,
+        *args.override,
+    ]
+    cfg = load_config(args.config, overrides)
+    rto = stages.run_rto(cfg)
+    ltv = stages.run_ltv(cfg, rto.tables)
+    with agents.torch_threads(1):
+        pre = rl_stages.run_pretrain(cfg, rto.tables, ltv.tables)
+    return cfg, rto, ltv, pre, out
+
+
+def pretrained(args: argparse.Namespace) -> None:
+    """The BC-pretrained agent (before any online episode) alone vs the informer alone."""
+    cfg, rto, ltv, pre, out = _setup(args)
+    df = rl_stages.compare_agent_vs_informer(
+        cfg, rto.tables, ltv.tables, pre.blobs["agent.zip"], args.compare_episodes, args.seeds
+    )
+    df.to_csv(out / "compare_pretrained.csv", index=False)
+
+
+def baseline(args: argparse.Namespace) -> None:
+    """Stage 6 (plain PPO from scratch, informer alone) with its evaluation episodes."""
+    cfg, rto, ltv, _, out = _setup(args, (f"online.log_std_init={args.log_std}",))
+    t0 = time.perf_counter()
+    res = rl_stages.run_baseline(cfg, rto.tables, ltv.tables)
+    res.tables["evaluation"].to_csv(out / "baseline_evaluation.csv", index=False)
+    res.tables["comparison"].to_csv(out / "baseline_comparison.csv", index=False)
+    eps = res.tables["episodes"]
+    (out / "baseline_meta.json").write_text(
+        json.dumps(
+            {
+                "log_std_init": args.log_std,
+                "seeds": list(args.seeds),
+                "fallbacks_total": {
+                    m: float(g["fallbacks"].sum()) for m, g in eps.groupby("method")
+                },
+                "wall_s": time.perf_counter() - t0,
+                "finished_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+
+
 def _md(df: pd.DataFrame, floatfmt: str = "{:.4g}") -> str:
     cols = list(df.columns)
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -108,6 +162,23 @@ def _md(df: pd.DataFrame, floatfmt: str = "{:.4g}") -> str:
         cells = [floatfmt.format(v) if isinstance(v, float) else str(v) for v in r]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _paired(df: pd.DataFrame, by: list[str]) -> pd.DataFrame:
+    """Per ``by`` and seed: in how many batches the agent alone beat the informer alone."""
+    keys = [*by, "seed", "eval_episode"]
+    w = df.pivot_table(index=keys, columns="mode", values="mse_T").reset_index()
+    w["agent_better"] = w["agent_alone"] < w["informer_alone"]
+    g = w.groupby([*by, "seed"])
+    return pd.DataFrame(
+        {
+            "agent_better": g["agent_better"].sum().astype(int),
+            "batches": g.size(),
+            "median ratio agent/informer": (w["agent_alone"] / w["informer_alone"])
+            .groupby([w[c] for c in [*by, "seed"]])
+            .median(),
+        }
+    ).reset_index()
 
 
 def report(args: argparse.Namespace) -> None:
@@ -199,6 +270,42 @@ def report(args: argparse.Namespace) -> None:
         w["ratio agent/informer"] = w["agent_alone"] / w["informer_alone"]
         print("\nRatio of MSE of T, agent alone / informer alone:\n")
         print(_md(w.reset_index()))
+        print("\nPaired per batch: batches where the agent's MSE of T is lower:\n")
+        print(_md(_paired(cmp_, ["log_std_init"])))
+        pre_file = folder / "compare_pretrained.csv"
+        if pre_file.is_file():
+            pre = pd.read_csv(pre_file)
+            pg = pre.groupby(["seed", "mode"]).agg(
+                mse_T=("mse_T", "mean"),
+                mse_T_after_1=("mse_T", lambda x: float(x.iloc[1:].mean())),
+                imitation_mean=("imitation_mean", "mean"),
+                CB_final=("CB_final", "mean"),
+                econ_cost=("econ_cost", "mean"),
+                violations=("violations", "sum"),
+                fallbacks=("fallbacks", "sum"),
+            )
+            print(
+                "\nBC-pretrained agent (before any online episode) alone vs informer alone, "
+                "same held-out batches (`pretrained` sub-command):\n"
+            )
+            print(_md(pg.reset_index()))
+            print("\nPaired per batch (same realizations): batches where the agent is better:\n")
+            print(_md(_paired(pre, [])))
+        base_file = folder / "baseline_evaluation.csv"
+        if base_file.is_file():
+            bmeta = json.loads((folder / "baseline_meta.json").read_text())
+            be = pd.read_csv(base_file)
+            end = be[be["train_episode"] == be["train_episode"].max()]
+            print(
+                f"\nPlain PPO (stage 6, log_std_init {bmeta['log_std_init']}), evaluation "
+                f"after K episodes; training fallbacks {bmeta['fallbacks_total']}:\n"
+            )
+            cols = ["method", "seed", "mode", "mse_T", "CB_final", "econ_cost", "fallbacks_sum"]
+            print(_md(end[cols]))
+            bc = pd.read_csv(folder / "baseline_comparison.csv")
+            bc = bc[(bc["metric"] == "mse_T")]
+            print("\nPlain PPO and informer alone, training-time MSE of T windows:\n")
+            print(_md(bc[["method", "window", "mean", "min", "max", "n_seeds"]]))
 
 
 def main() -> None:
@@ -213,10 +320,22 @@ def main() -> None:
     r.add_argument("--override", action="append", default=[], help="extra section.field=value")
     r.add_argument("--config", default=str(ROOT / "configs" / "paper.yaml"))
     r.add_argument("--out", default=str(DATA))
+    for name, text in (
+        ("pretrained", "BC-pretrained agent alone vs informer alone"),
+        ("baseline", "plain PPO (stage 6) with evaluation"),
+    ):
+        q = sub.add_parser(name, help=text)
+        q.add_argument("--kinetics-scale", type=float, default=1.0)
+        q.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+        q.add_argument("--compare-episodes", type=int, default=20)
+        q.add_argument("--log-std", type=float, default=-3.0)
+        q.add_argument("--override", action="append", default=[])
+        q.add_argument("--config", default=str(ROOT / "configs" / "paper.yaml"))
+        q.add_argument("--out", default=str(DATA))
     rep = sub.add_parser("report", help="print the markdown tables")
     rep.add_argument("--out", default=str(DATA))
     args = p.parse_args()
-    run(args) if args.cmd == "run" else report(args)
+    {"run": run, "pretrained": pretrained, "baseline": baseline, "report": report}[args.cmd](args)
 
 
 if __name__ == "__main__":
