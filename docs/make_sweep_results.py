@@ -28,6 +28,57 @@ def fmt(r: pd.Series) -> str:
     return f"{r['median']:.3g} [{r['q25']:.3g}, {r['q75']:.3g}]"
 
 
+def timing_table(meta: dict) -> str:
+    """Compute time of the stages per branch, from the artifacts the sweep's MLflow run names.
+
+    The sweep's child runs (``compare`` per branch) carry the upstream artifact keys, so the
+    manifests are found even if the config schema changed since the sweep ran.
+    """
+    from mlflow.tracking import MlflowClient
+
+    from tasks._stage import default_store
+    from tasks.settings import get_settings
+
+    st = get_settings()
+    client = MlflowClient(st.mlflow_tracking_uri)
+    exp = client.get_experiment_by_name(st.experiment)
+    runs = client.search_runs([exp.experiment_id], f"tags.sweep_key = '{meta['key']}'")
+    if not runs:
+        return "(no MLflow run of this sweep: timings unavailable)\n"
+    parent = runs[0].info.run_id
+    children = client.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent}'")
+    store = default_store()
+
+    def seconds(stage: str, key: str) -> tuple[str, dict]:
+        m = store.lookup(stage, key).manifest
+        return (f"{m['compute_seconds']:.0f}" if m else "–"), (m or {})
+
+    rows = [
+        "| branch | ilc_study s | pretrain s | online s | baseline s (PPO + informer) |",
+        "|---|---|---|---|---|",
+    ]
+    for c in sorted(children, key=lambda r: r.data.tags.get("branch", "")):
+        if c.data.tags.get("stage") != "compare":
+            continue
+        up = dict(kv.split("=", 1) for kv in c.data.tags["upstream_keys"].split(","))
+        on_s, on_m = seconds("online", up["online"])
+        base_s, _ = seconds("baseline", up["baseline"])
+        pre_s, _ = seconds("pretrain", on_m.get("upstream", {}).get("pretrain", ""))
+        ilc = [
+            x
+            for x in children
+            if x.data.tags.get("stage") == "ilc_study"
+            and x.data.tags.get("branch") == c.data.tags["branch"]
+        ]
+        ilc_s = seconds("ilc_study", ilc[0].data.tags["artifact_key"])[0] if ilc else "–"
+        rows.append(f"| {c.data.tags['branch']} | {ilc_s} | {pre_s} | {on_s} | {base_s} |")
+    return (
+        "Stage compute times, s (2 Dask workers sharing the 2 cores with other jobs):\n\n"
+        + "\n".join(rows)
+        + "\n"
+    )
+
+
 def main() -> None:
     out = Path(sys.argv[1])
     summary = pd.read_parquet(out / "summary.parquet")
@@ -77,6 +128,7 @@ def main() -> None:
                     f"{v.get('CB_final', '–')} | {v.get('T_violations', '–')} |"
                 )
         print()
+    print(timing_table(meta))
     dest = Path(__file__).resolve().parent / "figures"
     dest.mkdir(exist_ok=True)
     for png in sorted((out / "figures").glob("*.png")):
