@@ -13,13 +13,10 @@ fields it reads, its upstream stages, the pure ``ilcirl_core`` function that com
 4. log the stage as a child MLflow run of the pipeline's run (when a parent is given);
 5. return a :class:`StageRun` whose manifest is small JSON, never arrays.
 
-A stage module then only adds a Prefect task around it::
+A stage module then only declares its spec and its task::
 
     SPEC = StageSpec(name="rto", version=1, reads=STAGE_READS["rto"], compute=...)
-
-    @task(**task_options(SPEC))
-    def run(cfg, upstream=None, refresh=False, parent_run_id=None):
-        return stage_state(SPEC, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id)
+    run = stage_task(SPEC)
 
 The task's Prefect cache is keyed by the same stage key (``<stage>-<key>`` is the file name
 of the JSON record in result storage); before Prefect trusts a record, the key function
@@ -45,6 +42,7 @@ from tasks.store import ArtifactStore, Lookup, Manifest, compute_key
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+    from prefect import Task
     from prefect.states import State
 
     from tasks.tracking import Tracker
@@ -440,6 +438,28 @@ def task_options(spec: StageSpec) -> dict[str, Any]:
         "persist_result": True,
         "task_run_name": f"{spec.name}-v{spec.version}",
     }
+
+
+def stage_task(spec: StageSpec) -> Task[..., State]:
+    """The Prefect task of a stage: :func:`stage_state` with :func:`task_options`.
+
+    Its result is the stage artifact's manifest. A stage module ends with
+    ``run = stage_task(SPEC)``; the task's parameters are ``cfg``, ``upstream`` (the
+    upstream manifests by stage name), ``refresh`` and ``parent_run_id``.
+    """
+    from prefect import task
+
+    def run(
+        cfg: ExperimentConfig,
+        upstream: Mapping[str, Manifest] | None = None,
+        refresh: bool = False,
+        parent_run_id: str | None = None,
+    ) -> State:
+        return stage_state(spec, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id)
+
+    run.__name__ = run.__qualname__ = spec.name
+    run.__doc__ = f"Prefect task of stage ``{spec.name}``: {spec.description}"
+    return task(**task_options(spec))(run)
 
 
 def stage_state(

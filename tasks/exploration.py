@@ -9,17 +9,13 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from prefect import task
-
 from ilcirl_core.config import ExperimentConfig
 from ilcirl_core.rl_stages import RL_STAGE_READS, run_exploration_study
 from ilcirl_core.stages import Progress, StageOutput, Tables
-from tasks._stage import StageSpec, stage_state, task_options
-from tasks.store import Manifest
+from tasks._stage import StageSpec, stage_task
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-    from prefect.states import State
 
 
 def _compute(
@@ -48,12 +44,4 @@ SPEC = StageSpec(
 )
 
 
-@task(**task_options(SPEC))
-def run(
-    cfg: ExperimentConfig,
-    upstream: Mapping[str, Manifest] | None = None,
-    refresh: bool = False,
-    parent_run_id: str | None = None,
-) -> State:
-    """Prefect task of the exploration study; the result is the artifact's manifest."""
-    return stage_state(SPEC, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id)
+run = stage_task(SPEC)

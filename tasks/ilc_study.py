@@ -5,16 +5,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from prefect import task
-
 from ilcirl_core.config import ExperimentConfig
 from ilcirl_core.stages import STAGE_READS, Progress, StageOutput, Tables, run_ilc_study
-from tasks._stage import StageSpec, stage_state, task_options
-from tasks.store import Manifest
+from tasks._stage import StageSpec, stage_task
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-    from prefect.states import State
 
 
 def _compute(
@@ -40,12 +36,4 @@ SPEC = StageSpec(
 )
 
 
-@task(**task_options(SPEC))
-def run(
-    cfg: ExperimentConfig,
-    upstream: Mapping[str, Manifest] | None = None,
-    refresh: bool = False,
-    parent_run_id: str | None = None,
-) -> State:
-    """Prefect task of stage 3; the result is the artifact's manifest (see ``tasks._stage``)."""
-    return stage_state(SPEC, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id)
+run = stage_task(SPEC)
