@@ -85,7 +85,7 @@ online:             # Algorithm 2
   alpha: 10.0
   beta: 0.1
   theta_gain: 1.1
-  log_std_init: -3.0  # exploration study, docs/handover.md: smallest training-time error, agent-alone error tied with -2/-1
+  log_std_init: -3.0  # exploration study (docs/handover.md): smallest training-time error in all scenarios
   baseline_tracking_weight: 1.0
   seeds: [0]
   reward_signal: estimate   # T in Table 3: Kalman estimate (Eq. 45)

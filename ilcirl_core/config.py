@@ -201,13 +201,13 @@ class OnlineConfig(_Frozen):
     is the Gaussian policy's log-std when online training starts; behaviour cloning fits
     the mean only, so this is a free choice. The exploration study of issue 7.2
     (``docs/handover.md``, paper config, K = 1000, BC pretraining, seeds 0 and 1, nominal
-    plant and ``kinetics_scale = 1.05``) supports the smallest value tested: the
-    training-time MSE of T over the last 100 episodes grows with the spread (nominal:
-    2.4, 4.2, 14.3, 92 K² for −3, −2, −1, 0), because as θ of Eq. 44 goes to 0 the noisy
-    agent drives the plant; the deterministic agent-alone error after K episodes does not
-    separate −3, −2 and −1 within the seed spread (3.5-4.8 K² nominal, 4.1-7.1 K² under
-    mismatch) and is two orders of magnitude worse at 0 (185 K²). Values below −3 were
-    not tested.
+    plant and ``kinetics_scale`` 1.05 and 0.95) supports the smallest value tested: the
+    training-time MSE of T over the last 100 episodes grows with the spread in every
+    scenario (nominal: 2.4, 4.2, 14.3, 92 K² for −3, −2, −1, 0), because as θ of Eq. 44
+    goes to 0 the noisy agent drives the plant. The deterministic agent-alone error after
+    K episodes is not consistently ordered between −3, −2 and −1 (2.9-7.1 K²; −1 lowest
+    nominal and at 0.95, highest at 1.05) and is two orders of magnitude worse at 0
+    (≈ 190 K²). Values below −3 were not tested.
     """
 
     episodes: int = Field(1000, ge=1, description="K, total online episodes")
