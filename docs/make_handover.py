@@ -12,10 +12,19 @@ Two sub-commands:
     held-out batches (:func:`ilcirl_core.rl_stages.compare_agent_vs_informer`). Writes CSVs
     to ``docs/handover_data/<scenario>/``.
 
+``pretrained``
+    The behaviour-cloned agent before any online episode, alone, against the informer alone
+    on the same held-out batches (``compare_pretrained.csv``).
+
+``baseline``
+    Stage 6 (plain PPO from scratch and the informer alone) with its evaluation episodes
+    (``baseline_*.csv``).
+
 ``report``
     Reads those CSVs and prints the markdown tables of ``docs/handover.md``.
 
-Commands used for the hand-over (2 cores shared; one process per scenario)::
+Commands used for the hand-over (2 cores shared; one process per scenario; the full list
+is at the top of ``docs/handover.md``)::
 
     .venv/bin/python docs/make_handover.py run --kinetics-scale 1.0
     .venv/bin/python docs/make_handover.py run --kinetics-scale 1.05
