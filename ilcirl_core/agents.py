@@ -39,7 +39,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import Schedule
 
 from ilcirl_core.config import DisturbanceConfig, ExperimentConfig, ILCConfig, PretrainConfig
-from ilcirl_core.kalman import batch_noise_covariance, kf_update_selected, step_noise_covariances
+from ilcirl_core.ilc import LiftedBatchFilter
 from ilcirl_core.ltv import LTVModel
 from ilcirl_core.plant import BatchPlant, FloatArray
 
@@ -583,23 +583,14 @@ class FusedController:
         self.informer.end_batch(z_N, y_lab)
 
 
-class BatchKalmanFilter:
-    """The informer's Kalman filter without its QP (cascade of Section 3.2.3).
+class BatchKalmanFilter(LiftedBatchFilter):
+    """The informer's Kalman filter without its QP, for the lean controller.
 
-    The same recursion as :class:`ilcirl_core.ilc.HierarchicalILC` in modes ``"both"`` and
-    ``"within"``: whole-batch deviation estimate ``x̂`` with covariance ``P``; per step the
-    online update (Eqs. 37-41) and the prediction with the applied input (Eqs. 35-36); at
-    batch end the ``z(N)`` and lab updates, whose posterior starts the next batch
-    (``"both"``) or is discarded (``"within"``).
-
-    Parameters
-    ----------
-    model
-        Lifted LTV model.
-    plant
-        The controller's plant model (output maps).
-    ilc_cfg, dist_cfg
-        ``ILCConfig`` (``mode``, ``P0_scale``) and ``DisturbanceConfig`` (variances).
+    Exactly :class:`ilcirl_core.ilc.LiftedBatchFilter` (the filter
+    :class:`~ilcirl_core.ilc.HierarchicalILC` runs), with the informer's step names:
+    :meth:`start_batch`, :meth:`update` (Eqs. 37-41), :meth:`apply` (Eqs. 35-36),
+    :meth:`end_batch` and :meth:`estimate`. Modes ``"both"`` and ``"within"`` only (the
+    batch-to-batch-only informer does not filter within the batch).
     """
 
     def __init__(
@@ -607,63 +598,19 @@ class BatchKalmanFilter:
     ) -> None:
         if ilc_cfg.mode == "b2b":
             raise ValueError("the lean filter supports ilc.mode 'both' and 'within' only")
-        self.model, self.mode = model, ilc_cfg.mode
-        N, nx, nd = model.N, model.nx, plant.nd
-        self.N, self.nx, self.nu = N, nx, plant.nu
-        R_w = dist_cfg.variance("w") * np.eye(nd) if dist_cfg.random_walk else np.zeros((nd, nd))
-        R_v = dist_cfg.variance("v") * np.eye(nd)
-        self.Q_t = step_noise_covariances(model.Psi_d, R_w, R_v, N)  # Eq. 36
-        Q_k = batch_noise_covariance(model.Psi_d, R_w, R_v, N)  # Eq. 28
-        self.R_m = max(dist_cfg.variance("m"), 1e-12) * np.eye(len(plant.online_outputs))
-        self.R_n = max(dist_cfg.variance("n"), 1e-12) * np.eye(len(plant.quality_outputs))
-        self.P0 = ilc_cfg.P0_scale * Q_k + 1e-12 * np.eye(N * nx)
-        self.z_nom = model.x_nom[1:, list(plant.online_outputs)]
-        self.y_nom = model.x_nom[-1, list(plant.quality_outputs)]
-        self.online_idx = np.array([[t * nx + j for j in plant.online_outputs] for t in range(N)])
-        self.quality_idx = np.array([(N - 1) * nx + j for j in plant.quality_outputs])
-        self.x_post = np.zeros(N * nx)
-        self.P_post = self.P0.copy()
-        self.u_last = model.u_nom.reshape(-1).copy()
-        self.start_batch()
+        super().__init__(model, plant, ilc_cfg, dist_cfg)
 
     def start_batch(self) -> None:
         """Prior of a new batch: the last posterior (``both``) or the fresh prior."""
-        if self.mode == "within":
-            self.x_hat, self.P = np.zeros(self.N * self.nx), self.P0.copy()
-            self.u_cur = self.model.u_nom.reshape(-1).copy()
-        else:
-            self.x_hat, self.P = self.x_post.copy(), self.P_post.copy()
-            self.u_cur = self.u_last.copy()
-
-    def update(self, t: int, z: FloatArray) -> None:
-        """Online measurement update with ``z(t)``, ``t ≥ 1`` (Eqs. 37-41)."""
-        idx = self.online_idx[t - 1]
-        e = np.asarray(z, float) - self.z_nom[t - 1] - self.x_hat[idx]  # Eq. 37
-        up = kf_update_selected(self.x_hat, self.P, idx, e, self.R_m)
-        self.x_hat, self.P = up.x, up.P
+        self.reset_batch()
 
     def apply(self, t: int, u: FloatArray) -> None:
         """Prediction with the applied input of step ``t`` (Eqs. 35-36)."""
-        sl = slice(t * self.nu, (t + 1) * self.nu)
-        du = np.atleast_1d(np.asarray(u, float)) - self.u_cur[sl]
-        self.x_hat = self.x_hat + self.model.Psi_u[:, sl] @ du  # Eq. 35
-        self.P = self.P + self.Q_t[t]  # Eq. 36
-        self.u_cur[sl] = np.atleast_1d(np.asarray(u, float))
+        self.predict(t, u)
 
     def end_batch(self, z_N: FloatArray, y_lab: FloatArray) -> None:
-        """Terminal online and lab updates (Eq. 29's terminal part); keep the posterior."""
-        self.update(self.N, z_N)
-        e = np.asarray(y_lab, float) - self.y_nom - self.x_hat[self.quality_idx]
-        up = kf_update_selected(self.x_hat, self.P, self.quality_idx, e, self.R_n)
-        self.x_hat, self.P = up.x, up.P
-        self.x_post, self.P_post = self.x_hat.copy(), self.P.copy()
-        self.u_last = self.u_cur.copy()
-
-    def estimate(self, t: int) -> FloatArray:
-        """Absolute estimate of ``x(t)`` (``x0`` at ``t = 0``)."""
-        if t == 0:
-            return np.asarray(self.model.x_nom[0], float).copy()
-        return self.model.x_nom[t] + self.x_hat[(t - 1) * self.nx : t * self.nx]
+        """Terminal online and lab updates; the posterior starts the next batch."""
+        self.close_batch(z_N, y_lab)
 
 
 class LeanController:

@@ -272,7 +272,108 @@ class ILCQP:
         return float(np.sum(self.W * (term - self.sp) ** 2) + self.k * np.sum(u**2))
 
 
-class HierarchicalILC:
+class LiftedBatchFilter:
+    """The whole-batch Kalman filter of the informer (Sections 2.3-2.4, 3.2.3).
+
+    State: the deviation trajectory ``x̂ ∈ R^{N n_x}`` (blocks ``x(1)…x(N)``), its covariance
+    ``P`` and ``u_cur``, the inputs ``x̂`` refers to. Per step the online update with
+    ``z(t)`` (Eqs. 37-41) and the prediction with the applied input (Eqs. 35-36); at batch
+    end the ``z(N)`` and lab updates, whose posterior starts the next batch (the cascade;
+    mode ``"within"`` restarts every batch from the prior instead). Used by
+    :class:`HierarchicalILC` and, without any QP, by the lean deployment controller.
+
+    Parameters
+    ----------
+    model
+        Lifted LTV model along the nominal trajectory.
+    plant
+        The controller's model of the plant (output maps).
+    cfg
+        Informer settings (``mode``, ``P0_scale``).
+    noise
+        Disturbance settings; its variances give ``R_w, R_v, R_m, R_n``.
+    """
+
+    def __init__(
+        self, model: LTVModel, plant: BatchPlant, cfg: ILCConfig, noise: DisturbanceConfig
+    ) -> None:
+        self.model, self.plant, self.cfg = model, plant, cfg
+        N, nx = model.N, model.nx
+        self.N, self.nx, self.nu = N, nx, plant.nu
+        nd = plant.nd
+        R_w = noise.variance("w") * np.eye(nd) if noise.random_walk else np.zeros((nd, nd))
+        R_v = noise.variance("v") * np.eye(nd)
+        self.Q_t = step_noise_covariances(model.Psi_d, R_w, R_v, N)  # Eq. 36
+        self.Q_k = batch_noise_covariance(model.Psi_d, R_w, R_v, N)  # Eq. 28
+        nz, ny = len(plant.online_outputs), len(plant.quality_outputs)
+        self.R_m = max(noise.variance("m"), 1e-12) * np.eye(nz)
+        self.R_n = max(noise.variance("n"), 1e-12) * np.eye(ny)
+        # prior P_0 (not given by the paper): a white disturbance of variance P0_scale (K²)
+        # at every step, propagated through Ψ_d (the Q_k of Eq. 28 at unit variance)
+        self.P0 = cfg.P0_scale * batch_noise_covariance(
+            model.Psi_d, np.eye(nd), 0 * np.eye(nd), N
+        ) + 1e-12 * np.eye(N * nx)
+        self.z_nom = model.x_nom[1:, list(plant.online_outputs)]  # (N, nz)
+        self.y_nom = model.x_nom[-1, list(plant.quality_outputs)]
+        self._online_idx = np.array([[t * nx + j for j in plant.online_outputs] for t in range(N)])
+        self._quality_idx = np.array([(N - 1) * nx + j for j in plant.quality_outputs])
+        # posterior of the last batch (x̂_{k-1|k-1}, P_{k-1|k-1}) and its inputs u_{k-1}
+        self.x_post = np.zeros(N * nx)
+        self.P_post = self.P0.copy()
+        self.u_last = model.u_nom.reshape(-1).copy()
+        self.reset_batch()
+
+    def reset_batch(self) -> None:
+        """Prior of a batch: the cascade of Section 3.2.3 (or the fresh prior, ``within``)."""
+        if self.cfg.mode == "within":
+            self.x_hat = np.zeros(self.N * self.nx)
+            self.P = self.P0.copy()
+            self.u_cur = self.model.u_nom.reshape(-1).copy()
+        else:  # x̂_h(0|0) = x̂_{k-1|k-1}, P(0|0) = P_{k-1|k-1}, u_h(0) = u_{k-1}
+            self.x_hat = self.x_post.copy()
+            self.P = self.P_post.copy()
+            self.u_cur = self.u_last.copy()
+
+    def update(self, t: int, z: FloatArray) -> None:
+        """Online measurement update with ``z(t)``, ``t ≥ 1`` (Eqs. 37-41)."""
+        idx = self._online_idx[t - 1]  # L(t) = F H(t): block x(t)
+        e = np.asarray(z, float) - self.z_nom[t - 1] - self.x_hat[idx]  # Eq. 37
+        up = kf_update_selected(self.x_hat, self.P, idx, e, self.R_m)  # Eqs. 38-41
+        self.x_hat, self.P = up.x, up.P
+
+    def predict(self, t: int, u: FloatArray) -> None:
+        """Prediction with the input applied at step ``t`` (Eqs. 35-36)."""
+        u = np.atleast_1d(np.asarray(u, float))
+        sl = slice(t * self.nu, (t + 1) * self.nu)
+        self.x_hat, self.P = kf_predict(
+            self.x_hat, self.P, self.model.Psi_u[:, sl], u - self.u_cur[sl], self.Q_t[t]
+        )
+        self.u_cur[sl] = u
+
+    def close_batch(self, z_final: FloatArray, y_lab: FloatArray) -> None:
+        """Update with ``z(N)`` and the lab ``y(T_f)`` (Eq. 29's terminal part); keep it."""
+        self.update(self.N, z_final)
+        e = np.asarray(y_lab, float) - self.y_nom - self.x_hat[self._quality_idx]
+        up = kf_update_selected(self.x_hat, self.P, self._quality_idx, e, self.R_n)
+        self.x_hat, self.P = up.x, up.P
+        self._keep_posterior()
+
+    def estimate(self, t: int) -> FloatArray:
+        """Absolute filtered estimate of ``x(t)`` (``x0`` at ``t = 0``), shape ``(n_x,)``."""
+        if t == 0:
+            return self.model.x_nom[0].copy()
+        return self.model.x_nom[t] + self.x_hat[(t - 1) * self.nx : t * self.nx]
+
+    def estimated_trajectory(self) -> FloatArray:
+        """Absolute filtered trajectory ``x̂(1..N)``, shape ``(N, n_x)``."""
+        return self.model.x_nom[1:] + self.x_hat.reshape(self.N, self.nx)
+
+    def _keep_posterior(self) -> None:
+        self.x_post, self.P_post = self.x_hat.copy(), self.P.copy()
+        self.u_last = self.u_cur.copy()
+
+
+class HierarchicalILC(LiftedBatchFilter):
     """Kalman-filter ILC informer: batch-to-batch and within-batch layers in cascade.
 
     Per batch: :meth:`start_batch`, then for ``t = 0..N−1`` :meth:`action` (with the online
@@ -306,22 +407,7 @@ class HierarchicalILC:
     def __init__(
         self, model: LTVModel, plant: BatchPlant, cfg: ILCConfig, noise: DisturbanceConfig
     ) -> None:
-        self.model, self.plant, self.cfg = model, plant, cfg
-        N, nx = model.N, model.nx
-        self.N, self.nx, self.nu = N, nx, plant.nu
-        nd = plant.nd
-        R_w = noise.variance("w") * np.eye(nd) if noise.random_walk else np.zeros((nd, nd))
-        R_v = noise.variance("v") * np.eye(nd)
-        self.Q_t = step_noise_covariances(model.Psi_d, R_w, R_v, N)  # Eq. 36
-        self.Q_k = batch_noise_covariance(model.Psi_d, R_w, R_v, N)  # Eq. 28
-        nz, ny = len(plant.online_outputs), len(plant.quality_outputs)
-        self.R_m = max(noise.variance("m"), 1e-12) * np.eye(nz)
-        self.R_n = max(noise.variance("n"), 1e-12) * np.eye(ny)
-        # prior P_0 (not given by the paper): a white disturbance of variance P0_scale (K²)
-        # at every step, propagated through Ψ_d (the Q_k of Eq. 28 at unit variance)
-        self.P0 = cfg.P0_scale * batch_noise_covariance(
-            model.Psi_d, np.eye(nd), 0 * np.eye(nd), N
-        ) + 1e-12 * np.eye(N * nx)
+        super().__init__(model, plant, cfg, noise)
         self.qp = ILCQP(
             model,
             plant,
@@ -329,14 +415,6 @@ class HierarchicalILC:
             soft_penalty=cfg.soft_state_penalty,
             move_weight=cfg.input_move_weight,
         )
-        self.z_nom = model.x_nom[1:, list(plant.online_outputs)]  # (N, nz)
-        self.y_nom = model.x_nom[-1, list(plant.quality_outputs)]
-        self._online_idx = np.array([[t * nx + j for j in plant.online_outputs] for t in range(N)])
-        self._quality_idx = np.array([(N - 1) * nx + j for j in plant.quality_outputs])
-        # posterior of the last batch (x̂_{k-1|k-1}, P_{k-1|k-1}) and its inputs u_{k-1}
-        self.x_post = np.zeros(N * nx)
-        self.P_post = self.P0.copy()
-        self.u_last = model.u_nom.reshape(-1).copy()
         self.batch = 0
         self.fallbacks = 0
         self.fallback_history: list[int] = []
@@ -345,14 +423,7 @@ class HierarchicalILC:
     # ------------------------------------------------------------------ batch boundaries
     def start_batch(self) -> None:
         """Initialize a batch: the cascade of Section 3.2.3 (or a fresh prior, ``within``)."""
-        if self.cfg.mode == "within":
-            self.x_hat = np.zeros(self.N * self.nx)
-            self.P = self.P0.copy()
-            self.u_cur = self.model.u_nom.reshape(-1).copy()
-        else:  # x̂_h(0|0) = x̂_{k-1|k-1}, P(0|0) = P_{k-1|k-1}, u_h(0) = u_{k-1}
-            self.x_hat = self.x_post.copy()
-            self.P = self.P_post.copy()
-            self.u_cur = self.u_last.copy()
+        self.reset_batch()
         self.t = 0
         self.fallbacks = 0
         self._pending: tuple[int, FloatArray] | None = None
@@ -372,13 +443,9 @@ class HierarchicalILC:
         if self.cfg.mode == "b2b":  # one stacked update, Eqs. 29-33
             self._z_batch[self.N - 1] = z_final
             self._batch_update(y_lab)
+            self._keep_posterior()
         else:
-            self._update_online(self.N, z_final)
-            e = np.asarray(y_lab, float) - self.y_nom - self.x_hat[self._quality_idx]
-            up = kf_update_selected(self.x_hat, self.P, self._quality_idx, e, self.R_n)
-            self.x_hat, self.P = up.x, up.P
-        self.x_post, self.P_post = self.x_hat.copy(), self.P.copy()
-        self.u_last = self.u_cur.copy()
+            self.close_batch(z_final, y_lab)
         self.fallback_history.append(self.fallbacks)
         self.batch += 1
 
@@ -402,7 +469,7 @@ class HierarchicalILC:
                 self._z_batch[t - 1] = z
         else:
             if t > 0:
-                self._update_online(t, z)  # Eqs. 37-41
+                self.update(t, z)  # Eqs. 37-41
             sol = self._solve(t)  # Eq. 42
             self.plan = sol.u
         self.t = t
@@ -421,16 +488,6 @@ class HierarchicalILC:
         self._pending = (t, np.atleast_1d(np.asarray(u, float)))
         self._flush(t)
 
-    def estimate(self, t: int) -> FloatArray:
-        """Absolute filtered estimate of ``x(t)`` (``x0`` at ``t = 0``), shape ``(n_x,)``."""
-        if t == 0:
-            return self.model.x_nom[0].copy()
-        return self.model.x_nom[t] + self.x_hat[(t - 1) * self.nx : t * self.nx]
-
-    def estimated_trajectory(self) -> FloatArray:
-        """Absolute filtered trajectory ``x̂(1..N)``, shape ``(N, n_x)``."""
-        return self.model.x_nom[1:] + self.x_hat.reshape(self.N, self.nx)
-
     # ------------------------------------------------------------------ internals
     def _solve(self, t: int):
         sol = self.qp.solve(self.x_hat, self.u_cur, t)
@@ -446,20 +503,12 @@ class HierarchicalILC:
             return
         _, u = self._pending
         self._pending = None
-        sl = slice(t * self.nu, (t + 1) * self.nu)
-        du = u - self.u_cur[sl]
-        col = self.model.Psi_u[:, sl]
         if self.cfg.mode == "b2b":  # the open-loop batch: only the applied input changes x̂
-            self.x_hat = self.x_hat + col @ du
+            sl = slice(t * self.nu, (t + 1) * self.nu)
+            self.x_hat = self.x_hat + self.model.Psi_u[:, sl] @ (u - self.u_cur[sl])
+            self.u_cur[sl] = u
         else:
-            self.x_hat, self.P = kf_predict(self.x_hat, self.P, col, du, self.Q_t[t])
-        self.u_cur[sl] = u
-
-    def _update_online(self, t: int, z: FloatArray) -> None:
-        idx = self._online_idx[t - 1]  # L(t) = F H(t): block x(t)
-        e = np.asarray(z, float) - self.z_nom[t - 1] - self.x_hat[idx]  # Eq. 37
-        up = kf_update_selected(self.x_hat, self.P, idx, e, self.R_m)  # Eqs. 38-41
-        self.x_hat, self.P = up.x, up.P
+            self.predict(t, u)
 
     def _batch_update(self, y_lab: FloatArray) -> None:
         L = np.zeros((self._z_batch.size + len(self._quality_idx), self.N * self.nx))

@@ -350,3 +350,33 @@ def test_informer_prints_nothing_to_stdout():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout == ""
+
+
+def test_lean_filter_is_the_informers_filter_for_any_noise_setting():
+    # the deployment filter must reproduce the estimate the agent was trained on, also when
+    # R_w + 2 R_v differs from the unit prior (here 0.05 + 0.2 = 0.25)
+    from ilcirl_core.agents import BatchKalmanFilter
+
+    cfg, _, _, plant, model = rto_ltv("paper")
+    noise = DisturbanceConfig(v=0.1, w=0.05, m=0.02)
+    inf = HierarchicalILC(model, plant, cfg.ilc, noise)
+    kf = BatchKalmanFilter(model, plant, cfg.ilc, noise)
+    rng = np.random.default_rng(7)
+    for k in range(2):
+        if k:
+            inf.start_batch()
+            kf.start_batch()
+        for t in range(40):
+            z = None if t == 0 else model.x_nom[t, [2, 3]] + rng.normal(0, 0.3, 2)
+            inf.action(t, z)
+            if z is not None:
+                kf.update(t, z)
+            np.testing.assert_allclose(kf.estimate(t), inf.estimate(t), rtol=0, atol=1e-10)
+            u = np.array([rng.uniform(0, 2)])
+            inf.apply(t, u)
+            kf.apply(t, u)
+        z, y = model.x_nom[-1, [2, 3]], model.x_nom[-1, [0, 1]] + 1e-3
+        inf.end_batch(z, y)
+        kf.end_batch(z, y)
+        np.testing.assert_allclose(kf.x_post, inf.x_post, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(kf.P_post, inf.P_post, rtol=0, atol=1e-12)
