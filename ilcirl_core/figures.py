@@ -224,61 +224,58 @@ def pretrain_figures(tables: dict[str, pd.DataFrame]) -> dict[str, Figure]:
     return figs
 
 
+def _flow_and_T_3d(
+    traj: pd.DataFrame,
+    tables: dict[str, pd.DataFrame],
+    prefix: str,
+    label: str,
+    T_bounds: Sequence[float],
+) -> dict[str, Figure]:
+    """The applied flow and T over episodes (Figs. 12-15), against the nominal trajectory."""
+    return {
+        f"{prefix}_action_3d": trajectory_3d(
+            traj,
+            "u",
+            episode_col="episode",
+            reference=_nominal(tables, "F"),
+            title=f"{label}: applied flow u over episodes",
+        ),
+        f"{prefix}_T_3d": trajectory_3d(
+            traj,
+            "T",
+            episode_col="episode",
+            reference=_nominal(tables, "T"),
+            bounds=T_bounds,
+            title=f"{label}: reactor temperature T",
+        ),
+    }
+
+
 def online_figures(
     tables: dict[str, pd.DataFrame], *, T_bounds: Sequence[float] = (298, 378)
 ) -> dict[str, Figure]:
-    """Figs. 11-13 (θ, the action and T during online fusion training)."""
-    figs: dict[str, Figure] = {}
+    """Figs. 11-13 (θ, the action and T during online fusion training), first seed."""
     traj = tables.get("trajectories")
     if traj is None or not len(traj):
-        return figs
+        return {}
     first = traj[traj["seed"] == traj["seed"].min()]
-    figs["online_theta_3d"] = trajectory_3d(
-        first, "theta", episode_col="episode", title="online IL-CIRL: fusion weight θ (Eq. 44)"
-    )
-    figs["online_action_3d"] = trajectory_3d(
-        first,
-        "u",
-        episode_col="episode",
-        reference=_nominal(tables, "F"),
-        title="online IL-CIRL: applied flow u (Eq. 43)",
-    )
-    figs["online_T_3d"] = trajectory_3d(
-        first,
-        "T",
-        episode_col="episode",
-        reference=_nominal(tables, "T"),
-        bounds=T_bounds,
-        title="online IL-CIRL: reactor temperature T",
-    )
-    return figs
+    figs = {
+        "online_theta_3d": trajectory_3d(
+            first, "theta", episode_col="episode", title="online IL-CIRL: fusion weight θ (Eq. 44)"
+        )
+    }
+    return figs | _flow_and_T_3d(first, tables, "online", "online IL-CIRL (Eq. 43)", T_bounds)
 
 
 def baseline_figures(
     tables: dict[str, pd.DataFrame], *, T_bounds: Sequence[float] = (298, 378)
 ) -> dict[str, Figure]:
-    """Figs. 14-15 (the action and T of plain PPO)."""
-    figs: dict[str, Figure] = {}
+    """Figs. 14-15 (the action and T of plain PPO), first seed."""
     traj = tables.get("trajectories")
     if traj is None or not len(traj):
-        return figs
+        return {}
     first = traj[(traj["seed"] == traj["seed"].min()) & (traj["method"] == "ppo")]
-    figs["ppo_action_3d"] = trajectory_3d(
-        first,
-        "u",
-        episode_col="episode",
-        reference=_nominal(tables, "F"),
-        title="plain PPO: applied flow over episodes",
-    )
-    figs["ppo_T_3d"] = trajectory_3d(
-        first,
-        "T",
-        episode_col="episode",
-        reference=_nominal(tables, "T"),
-        bounds=T_bounds,
-        title="plain PPO: reactor temperature T",
-    )
-    return figs
+    return _flow_and_T_3d(first, tables, "ppo", "plain PPO", T_bounds)
 
 
 def comparison_figures(

@@ -174,31 +174,20 @@ def run_study_mode(
     U_prev = None
     sp = plant.objective.setpoints[plant.objective.terminal_states.index(plant.state_index("C_B"))]
     for k in range(real.batches):
-        if informer is None:
-            X, U = run_batch(
-                sim,
-                plant,
-                cfg.disturbance,
-                real.d[k],
-                real.m[k],
-                real.n[k],
-                u_open_loop=model.u_nom,
-            )
-            est = None
-        else:
-            if k > 0:
-                informer.start_batch()
-            X, U = run_batch(
-                sim,
-                plant,
-                cfg.disturbance,
-                real.d[k],
-                real.m[k],
-                real.n[k],
-                controller=informer.action,
-                on_end=informer.end_batch,
-            )
-            est = informer.estimated_trajectory()
+        if informer is not None and k > 0:
+            informer.start_batch()
+        X, U = run_batch(
+            sim,
+            plant,
+            cfg.disturbance,
+            real.d[k],
+            real.m[k],
+            real.n[k],
+            controller=None if informer is None else informer.action,
+            u_open_loop=model.u_nom if informer is None else None,
+            on_end=None if informer is None else informer.end_batch,
+        )
+        est = None if informer is None else informer.estimated_trajectory()
         met = _batch_metrics(X, U, U_prev, model, plant, est, sp)
         met["fallbacks"] = float(informer.fallback_history[-1]) if informer else 0.0
         Xs.append(X)

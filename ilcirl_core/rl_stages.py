@@ -779,24 +779,22 @@ def run_baseline(
     rto: Tables,
     ltv: Tables,
     progress: Progress | None = None,
-    online_tables: Tables | None = None,
 ) -> StageOutput:
     """Stage 6: plain PPO from scratch on ``PlantEnv`` and the informer alone.
 
     Same Table-2 hyperparameters, the same ``K`` and seeds as stage 5, the same initial
-    log-std (``online.log_std_init``), the same disturbance and noise realizations. With
-    ``online_tables`` (stage 5's tables) the comparison table also holds IL-CIRL.
+    log-std (``online.log_std_init``), the same disturbance and noise realizations. The
+    table against IL-CIRL is the ``compare`` stage's (:func:`ilcirl_core.compare.run_compare`).
 
     Evaluation: at the same points and on the same held-out realizations as stage 5
     (:class:`TrainingEvaluator`), plain PPO alone (mode ``agent_alone``) and the informer
     alone (``informer_alone``, the reference), so the evaluation of the two agents is
-    directly comparable. With ``online_tables`` holding an ``evaluation_episodes`` table,
-    IL-CIRL's evaluation rows are included.
+    directly comparable.
 
     Returns
     -------
     StageOutput
-        Tables ``episodes`` (methods ``ppo`` and ``informer``, plus ``ilcirl`` if given),
+        Tables ``episodes`` (methods ``ppo`` and ``informer``),
         ``comparison``, ``trajectories``, ``evaluation`` and ``evaluation_episodes``;
         blobs ``agent_seed<s>.zip`` and ``agent.zip`` (plain PPO).
     """
@@ -842,10 +840,6 @@ def run_baseline(
             progress(done, grand)
         tables.append(_episodes_table(irows, "informer", s))
     blobs["agent.zip"] = blobs[f"agent_seed{o.seeds[0]}.zip"]
-    if online_tables is not None:
-        tables.insert(0, online_tables["episodes"])
-        if "evaluation_episodes" in online_tables:
-            eval_frames.insert(0, online_tables["evaluation_episodes"])
     episodes = pd.concat(tables, ignore_index=True)
     return _episode_output(
         episodes,

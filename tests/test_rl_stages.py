@@ -241,14 +241,18 @@ def test_saved_agent_reloads_and_acts_on_plant(cfg, upstream, online):
 
 
 def test_baseline_same_realizations_and_comparison(cfg, upstream, online):
-    out = rl_stages.run_baseline(cfg, *upstream, online_tables=online.tables)
-    ep = out.tables["episodes"]
+    from ilcirl_core.compare import run_compare
+
+    out = rl_stages.run_baseline(cfg, *upstream)
+    assert set(out.tables["episodes"]["method"]) == {"ppo", "informer"}
+    both = run_compare(online.tables, out.tables)  # the compare stage merges stages 5 and 6
+    ep = both.tables["episodes"]
     assert set(ep["method"]) == {"ilcirl", "ppo", "informer"}
     counts = ep.groupby(["method", "seed"]).size()
     assert (counts == cfg.online.episodes).all()
     assert (ep.loc[ep["method"] == "ppo", "theta_mean"] == 0.0).all()
     assert (ep.loc[ep["method"] == "informer", "theta_mean"] == 1.0).all()
-    comp = out.tables["comparison"]
+    comp = both.tables["comparison"]
     assert set(comp["method"]) == {"ilcirl", "ppo", "informer"}
     # the informer alone is replayed on exactly the stage-5/6 realizations
     plant = stages.model_plant(cfg)
@@ -259,7 +263,7 @@ def test_baseline_same_realizations_and_comparison(cfg, upstream, online):
     np.testing.assert_array_equal(ref["mse_T"].to_numpy(), [r["mse_T"] for r in rows])
     # evaluation: plain PPO alone and the informer reference, at the same points and on
     # the same held-out realizations as IL-CIRL's evaluation
-    ev = out.tables["evaluation"]
+    ev = both.tables["evaluation"]
     assert set(ev["method"]) == {"ilcirl", "ppo"}
     assert set(ev.loc[ev["method"] == "ppo", "mode"]) == {"agent_alone", "informer_alone"}
     assert sorted(set(ev.loc[ev["method"] == "ppo", "train_episode"])) == [0, 3, 5]
