@@ -112,21 +112,27 @@ def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | Non
     """``run`` and ``explore``: check, print the plan, then run the pipeline flow."""
     from flows.preflight import preflight, print_plan
     from flows.registry import load_stages, plan
+    from flows.store_run import all_from_store, run_from_store
 
     t0 = time.perf_counter()
     path, cfg = preflight(args.config, args.overrides)
     stages = load_stages(names)
-    print_plan(stages, cfg, plan(list(names), **flags))
-    from flows.pipeline import pipeline
-    from tasks.prefect_server import prefect_api
+    actions = plan(list(names), **flags)
+    rows = print_plan(stages, cfg, actions)
+    if all_from_store(rows) and not os.environ.get("PREFECT_API_URL", "").strip():
+        print("  (no temporary Prefect server: nothing runs; the record goes to MLflow)")
+        result = run_from_store(str(path), list(args.overrides), stages, actions)
+    else:
+        from flows.pipeline import pipeline
+        from tasks.prefect_server import prefect_api
 
-    with prefect_api():
-        result = pipeline(
-            config_path=str(path),
-            overrides=list(args.overrides),
-            stage_names=list(names),
-            **flags,
-        )
+        with prefect_api():
+            result = pipeline(
+                config_path=str(path),
+                overrides=list(args.overrides),
+                stage_names=list(names),
+                **flags,
+            )
     print(f"\nconfig {cfg.name!r} ({path}), hash {result['config_hash']}")
     _print_stage_rows(result["stages"])
     _print_where(result, t0)
@@ -260,7 +266,7 @@ def expected_errors() -> tuple[type[BaseException], ...]:
     code 2), and a damaged artifact a reader could not use (the last one; exit code 1)."""
     from flows.registry import PipelineError
     from flows.report import ReportError
-    from flows.sweep import SweepError
+    from flows.sweep_grid import SweepError
     from ilcirl_core.config import ConfigError
     from tasks.prefect_server import PrefectApiError
     from tasks.s3 import StoreUrlError

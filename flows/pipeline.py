@@ -1,14 +1,17 @@
-"""The pipeline flow: the stages of a stage list (by default the main pipeline), in order.
+"""The pipeline flow: the stages of a stage list (by default the main pipeline).
 
 Wiring only: the stages come from :mod:`flows.registry`, and a stage's upstream manifests
-are handed to it by name, as its spec declares. Per pipeline run: one MLflow parent run
-(config hash, git commit, Prefect flow-run id), one child run per stage that ran or was
-taken from the store, a log line per stage saying which, and the HTML run report.
+are handed to it by name, as its spec declares. With ``ILCIRL_WORKERS`` above 1 (default:
+the machine's cores) the stages that do not depend on each other compute side by side, in
+the processes of a stage pool (:mod:`tasks._pool`); otherwise one after the other. Per
+pipeline run: one MLflow parent run (config hash, git commit, Prefect flow-run id), one
+child run per stage that ran or was taken from the store, a log line per stage saying
+which, and the HTML run report.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from prefect import flow
@@ -24,9 +27,12 @@ from flows.registry import (
     resolve_config_path,
     stage_keys,
 )
+from flows.store_run import start_parent, write_report
 from ilcirl_core.config import ExperimentConfig, load_config
+from tasks._pool import concurrent_stages, stage_pool
 from tasks._prefect import source_of
 from tasks._stage import default_store
+from tasks._work import pipeline_workers
 from tasks.prefect_artifacts import publish_report_link
 from tasks.store import ArtifactStore, Manifest
 from tasks.tracking import Tracker
@@ -48,12 +54,7 @@ def _run_one_stage(
     if action == "skip":
         found = store.lookup(name, key)
         return found.manifest, {"key": key, "state": "Skipped", "source": found.status}
-    missing = [u for u in st.spec.upstream if manifests.get(u) is None]
-    if missing:
-        raise PipelineError(
-            f"stage {name} needs the artifacts of {missing}, which are not in the store "
-            f"for this config; run the pipeline without --only first"
-        )
+    _check_upstream(st, manifests)
     state = st.task(
         cfg=cfg,
         upstream={u: manifests[u] for u in st.spec.upstream},
@@ -66,32 +67,79 @@ def _run_one_stage(
     return manifest, row
 
 
-def _start_parent(
-    tracker: Tracker, cfg: ExperimentConfig, config_path: str, flow_run_id: object
-) -> str:
-    """The pipeline's MLflow parent run (config, hash, git commit, Prefect flow run)."""
-    return tracker.start_pipeline(
-        config=cfg.model_dump(mode="json"),
-        config_hash=cfg.config_hash(),
-        flow_run_id=str(flow_run_id),
-        run_name=f"pipeline-{cfg.name}",
-        tags={"config_name": cfg.name, "config_path": str(config_path)},
-    )
+def _check_upstream(st: Stage, have: Mapping[str, object]) -> None:
+    missing = [u for u in st.spec.upstream if have.get(u) is None]
+    if missing:
+        raise PipelineError(
+            f"stage {st.spec.name} needs the artifacts of {missing}, which are not in the "
+            f"store for this config; run the pipeline without --only first"
+        )
 
 
-def _write_report(tracker: Tracker, parent: str, config_name: str) -> None:
-    """The run report, from the stored artifacts, logged with the parent run and linked
-    from a Prefect link artifact."""
-    logger = get_run_logger()
-    try:
-        from flows.report import build_report
+def _side_by_side(
+    stages: Sequence[Stage],
+    actions: Mapping[str, Action],
+    keys: Mapping[str, str],
+    store: ArtifactStore,
+) -> tuple[set[str], int]:
+    """The stages to compute that can run beside another, and the processes to use
+    (``ILCIRL_WORKERS``, at most as many as can run at once; 1: one after the other)."""
+    computing = [
+        st.spec.name
+        for st in stages
+        if actions[st.spec.name] == "refresh"
+        or (
+            actions[st.spec.name] == "run"
+            and store.lookup(st.spec.name, keys[st.spec.name]).status != "hit"
+        )
+    ]
+    side, width = concurrent_stages(computing, {st.spec.name: st.spec.upstream for st in stages})
+    return side, min(pipeline_workers(), width) if side else 1
 
-        page = build_report(parent)
-        tracker.client.log_artifact(parent, str(page))
-        publish_report_link(config_name, page)
-        logger.info("run report: %s", page)
-    except Exception as err:  # a report problem must not fail a finished pipeline
-        logger.warning("run report not written: %s: %s", type(err).__name__, err)
+
+def _run_side_by_side(
+    stages: Sequence[Stage],
+    actions: Mapping[str, Action],
+    keys: Mapping[str, str],
+    cfg: ExperimentConfig,
+    manifests: dict[str, Manifest | None],
+    report: dict[str, dict[str, str]],
+    parent: str,
+    side: set[str],
+) -> None:
+    """Submit every stage as a Prefect task, each as soon as its upstream is done; the
+    stages of ``side`` compute in the stage pool. Waits for all of them, so a failure of
+    one leaves the others' artifacts stored; then raises the first failure in run order."""
+    from prefect.futures import wait
+
+    store = default_store()
+    futures: dict[str, Any] = {}
+    for st in stages:
+        name = st.spec.name
+        if actions[name] == "skip":
+            found = store.lookup(name, keys[name])
+            manifests[name] = found.manifest
+            report[name] = {"key": keys[name], "state": "Skipped", "source": found.status}
+            continue
+        have = {**manifests, **futures}
+        _check_upstream(st, have)
+        futures[name] = st.task.submit(
+            cfg=cfg,
+            upstream={u: have[u] for u in st.spec.upstream},
+            refresh=actions[name] == "refresh",
+            parent_run_id=parent,
+            isolate=name in side,
+        )
+    wait(list(futures.values()))
+    for name, fut in futures.items():
+        manifest = fut.result()
+        manifests[name] = manifest
+        state = fut.state
+        report[name] = {
+            "key": manifest["key"],
+            "state": str(state.name),
+            "source": source_of(state),
+        }
 
 
 @flow(name="ilcirl-pipeline", validate_parameters=True)
@@ -138,20 +186,31 @@ def pipeline(  # long: its docstring; the flow is one sequence of stages
     tracker.check()
     plan_text = ", ".join(f"{n}={a}" for n, a in actions.items())
     logger.info("pipeline for config %r (hash %s): %s", cfg.name, cfg.config_hash(), plan_text)
-    parent = _start_parent(tracker, cfg, config_path, flow_run.id)
+    parent = start_parent(tracker, cfg, config_path, flow_run.id)
     manifests: dict[str, Manifest | None] = {}
     report: dict[str, dict[str, str]] = {}
+    side, workers = _side_by_side(stages, actions, keys, store)
     try:
-        for st in stages:
-            name = st.spec.name
-            manifests[name], report[name] = _run_one_stage(
-                st, actions[name], keys[name], cfg, manifests, parent, store
-            )
+        if workers > 1:
+            logger.info("computing %s side by side in %d processes", sorted(side), workers)
+            with stage_pool(workers) as pool:
+                try:
+                    _run_side_by_side(stages, actions, keys, cfg, manifests, report, parent, side)
+                except BaseException:
+                    pool.finish_logging(raise_errors=False)  # the stage's error is the news
+                    raise
+                pool.finish_logging()  # the child runs are complete before the report
+        else:
+            for st in stages:
+                name = st.spec.name
+                manifests[name], report[name] = _run_one_stage(
+                    st, actions[name], keys[name], cfg, manifests, parent, store
+                )
     except BaseException:
         tracker.finish(parent, "FAILED")
         raise
     ran = [n for n, r in report.items() if r["source"] in ("computed", "recomputed")]
-    _write_report(tracker, parent, cfg.name)
+    write_report(tracker, parent, logger, lambda page: publish_report_link(cfg.name, page))
     tracker.finish(
         parent,
         "FINISHED",

@@ -14,7 +14,14 @@ import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
-from flows.registry import Action, Stage, format_duration, preview, resolve_config_path
+from flows.registry import (
+    Action,
+    PlanRow,
+    Stage,
+    format_duration,
+    preview,
+    resolve_config_path,
+)
 from ilcirl_core.config import ExperimentConfig, load_config
 from tasks._stage import default_store
 from tasks._work import seed_workers
@@ -69,8 +76,10 @@ def preflight(
     return path, cfg
 
 
-def print_plan(stages: Sequence[Stage], cfg: ExperimentConfig, actions: dict[str, Action]) -> float:
-    """Print what each stage will do and the estimated compute time; return the total."""
+def print_plan(
+    stages: Sequence[Stage], cfg: ExperimentConfig, actions: dict[str, Action]
+) -> list[PlanRow]:
+    """Print what each stage will do and the estimated compute time; return the plan."""
     rows = preview(stages, cfg, actions, default_store())
     print(f"plan for config {cfg.name!r} (hash {cfg.config_hash()}):")
     for r in rows:
@@ -88,4 +97,4 @@ def print_plan(stages: Sequence[Stage], cfg: ExperimentConfig, actions: dict[str
         )
     else:
         print("  nothing to compute: every stage is taken from the store")
-    return total
+    return rows

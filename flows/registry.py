@@ -59,14 +59,14 @@ def load_stages(names: Sequence[str] = PIPELINE) -> list[Stage]:
         If a module lacks ``SPEC``/``run``, its spec has another name, or a stage's
         upstream does not come earlier in ``names``.
     """
-    from prefect.tasks import Task
+    from tasks._prefect import LazyTask
 
     stages: list[Stage] = []
     seen: set[str] = set()
     for name in names:
         module = importlib.import_module(f"tasks.{name}")
         spec, task = getattr(module, "SPEC", None), getattr(module, "run", None)
-        if not isinstance(spec, StageSpec) or not isinstance(task, Task):
+        if not isinstance(spec, StageSpec) or not isinstance(task, LazyTask):
             raise PipelineError(f"tasks/{name}.py must define SPEC (a StageSpec) and a task `run`")
         if spec.name != name:
             raise PipelineError(f"tasks/{name}.py defines SPEC.name={spec.name!r}")

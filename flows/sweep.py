@@ -18,11 +18,9 @@ the summary once everything is done. The analysis itself is :mod:`flows.sweep_su
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -30,10 +28,9 @@ import pandas as pd
 from prefect import flow
 from prefect.logging import get_run_logger
 
-from flows.registry import Stage, load_stages, resolve_config_path
+from flows.registry import Stage, load_stages
+from flows.sweep_grid import Branch, SweepError, branch_configs, scenarios_of, sweep_key
 from flows.sweep_summary import branch_rows, episode_figures, summarize, summary_markdown
-from ilcirl_core.config import ExperimentConfig, canonical_json, load_config
-from ilcirl_core.plant_registry import plant_entry
 from tasks._prefect import source_of
 from tasks._stage import default_store
 from tasks.prefect_server import drain_prefect_services, prefect_api
@@ -44,61 +41,19 @@ from tasks.tracking import Tracker
 if TYPE_CHECKING:
     from prefect_dask import DaskTaskRunner
 
+__all__ = [
+    "Branch",
+    "SweepError",
+    "branch_configs",
+    "run_sweep",
+    "scenarios_of",
+    "summarize",
+    "sweep_flow",
+    "sweep_key",
+]
+
 #: stages computed once for the whole sweep (they read neither seed nor scenario fields)
 SHARED = ("rto", "ltv")
-
-
-class SweepError(ValueError):
-    """A sweep argument is invalid (unknown scenario, empty seed list, ...)."""
-
-
-@dataclass(frozen=True)
-class Branch:
-    """One (scenario, seed) branch of the sweep and its config."""
-
-    scenario: str
-    seed: int
-    cfg: ExperimentConfig
-
-
-def scenarios_of(cfg: ExperimentConfig) -> dict[str, tuple[str, ...]]:
-    """The named scenarios of the config's plant (dotted overrides), from the plant registry."""
-    return dict(plant_entry(cfg.plant.kind).scenarios)
-
-
-def branch_configs(
-    config_path: str, scenarios: Sequence[str], seeds: Sequence[int], overrides: Sequence[str] = ()
-) -> list[Branch]:
-    """Build and validate every branch's config before anything runs.
-
-    Raises
-    ------
-    SweepError
-        If a scenario is unknown for the config's plant or no seed / scenario is given.
-    ConfigError
-        If an override makes a config invalid.
-    """
-    if not seeds:
-        raise SweepError("sweep: give at least one seed")
-    if not scenarios:
-        raise SweepError("sweep: give at least one scenario")
-    path = resolve_config_path(config_path)
-    known = scenarios_of(load_config(path, list(overrides)))
-    unknown = [s for s in scenarios if s not in known]
-    if unknown:
-        raise SweepError(f"sweep: unknown scenario(s) {unknown}; known: {sorted(known)}")
-    out = []
-    for sc in scenarios:
-        for s in seeds:
-            ov = [*overrides, *known[sc], f"seed={int(s)}", f"online.seeds=[{int(s)}]"]
-            out.append(Branch(sc, int(s), load_config(path, ov)))
-    return out
-
-
-def sweep_key(branches: Sequence[Branch]) -> str:
-    """Short hash naming the sweep's output folder (its branches' config hashes)."""
-    ident = canonical_json([[b.scenario, b.seed, b.cfg.config_hash()] for b in branches])
-    return hashlib.sha256(ident.encode()).hexdigest()[:16]
 
 
 def make_task_runner(address: str | None, workers: int) -> DaskTaskRunner:

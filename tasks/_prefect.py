@@ -63,15 +63,49 @@ def task_options(spec: StageSpec) -> dict[str, Any]:
     }
 
 
-def stage_task(spec: StageSpec) -> Task[..., State]:
+class LazyTask:
+    """A stage's Prefect task, built on first use.
+
+    Importing Prefect costs most of a second; ``ilcirl status``, the plan and a run whose
+    every stage is in the store never need a task. Attribute access and calls go to the
+    real :class:`prefect.Task` (``.fn``, ``.submit``, ``.with_options``, ...).
+    """
+
+    def __init__(self, spec: StageSpec) -> None:
+        self.spec = spec
+        self._task: Task[..., State] | None = None
+
+    @property
+    def task(self) -> Task[..., State]:
+        """The Prefect task (created, and Prefect imported, on first access)."""
+        if self._task is None:
+            self._task = _make_task(self.spec)
+        return self._task
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        return self.task(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__") or name in ("spec", "_task"):
+            raise AttributeError(name)
+        return getattr(self.task, name)
+
+
+def stage_task(spec: StageSpec) -> LazyTask:
     """The Prefect task of a stage: :func:`stage_state` with :func:`task_options`.
 
     Its result is the stage artifact's manifest. A stage module ends with
     ``run = stage_task(SPEC)``; the task's parameters are ``cfg``, ``upstream`` (the
     upstream manifests by stage name), ``refresh``, ``parent_run_id`` and ``services``
     (the store URL and tracking URI to use, :class:`tasks.settings.Services`; default:
-    the settings of the process that runs the task).
+    the settings of the process that runs the task) and ``isolate`` (compute in the
+    pipeline's stage pool, :mod:`tasks._pool`). Prefect is imported when the task is
+    first used (:class:`LazyTask`).
     """
+    return LazyTask(spec)
+
+
+def _make_task(spec: StageSpec) -> Task[..., State]:
     from prefect import task
 
     def run(
@@ -80,9 +114,16 @@ def stage_task(spec: StageSpec) -> Task[..., State]:
         refresh: bool = False,
         parent_run_id: str | None = None,
         services: Services | None = None,
+        isolate: bool = False,
     ) -> State:
         return stage_state(
-            spec, cfg, upstream, refresh=refresh, parent_run_id=parent_run_id, services=services
+            spec,
+            cfg,
+            upstream,
+            refresh=refresh,
+            parent_run_id=parent_run_id,
+            services=services,
+            isolate=isolate,
         )
 
     run.__name__ = run.__qualname__ = spec.name
@@ -99,6 +140,7 @@ def stage_state(
     parent_run_id: str | None = None,
     store: ArtifactStore | ObjectStore | None = None,
     services: Services | None = None,
+    isolate: bool = False,
 ) -> State:
     """Body of a stage task: :func:`tasks._run.run_stage`, returned as a named state.
 
@@ -126,6 +168,7 @@ def stage_state(
         tracker=tracker,
         parent_run_id=parent_run_id,
         on_progress=progress,
+        isolate=isolate,
     )
     progress.finish()
     publish_stage_artifacts(cfg.name, run.manifest, run.source, store)

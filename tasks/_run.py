@@ -6,7 +6,9 @@
 3. on a hit, return the stored manifest; on a miss (or a corrupt artifact, which is
    logged) load the upstream tables and blobs, call the core function (with a progress
    bar), render its figures and commit the artifact atomically;
-4. log the stage as a child MLflow run of the pipeline's run (when a parent is given);
+4. log the stage as a child MLflow run of the pipeline's run (when a parent is given; while
+   stages run side by side, in the stage pool's logging thread, so that the next stage
+   does not wait for it);
 5. return a :class:`StageRun` whose manifest is small JSON, never arrays.
 
 Nothing here imports Prefect: a stage runs the same from a notebook, a test or the CLI.
@@ -14,8 +16,10 @@ Nothing here imports Prefect: a stage runs the same from a notebook, a test or t
 
 from __future__ import annotations
 
+import functools
 import io
 import logging
+import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -23,6 +27,7 @@ from importlib.metadata import PackageNotFoundError, version
 from typing import TYPE_CHECKING
 
 from ilcirl_core.config import ExperimentConfig
+from tasks._pool import bar_position, current_pool, release_bar_position
 from tasks._stage import (
     ProgressHook,
     Source,
@@ -54,6 +59,8 @@ _LIBRARIES = (
 
 def _logger() -> logging.Logger | logging.LoggerAdapter[logging.Logger]:
     """Prefect's run logger inside a task or flow run (shown in the UI), else ``ilcirl``."""
+    if "prefect" not in sys.modules:  # no Prefect run without Prefect (and no import)
+        return logging.getLogger("ilcirl.stage")
     from prefect.exceptions import MissingContextError
     from prefect.logging import get_run_logger
 
@@ -94,8 +101,15 @@ class _Bar:
     ``hook`` (if given) is told every call too, bar or not.
     """
 
-    def __init__(self, label: str, enabled: bool, hook: ProgressHook | None = None) -> None:
+    def __init__(
+        self,
+        label: str,
+        enabled: bool,
+        hook: ProgressHook | None = None,
+        position: int | None = None,
+    ) -> None:
         self.label, self.enabled, self.bar, self.hook = label, enabled, None, hook
+        self.position = position
 
     def __call__(self, done: int, total: int) -> None:
         if self.hook is not None:
@@ -105,13 +119,22 @@ class _Bar:
         if self.bar is None:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=total, desc=self.label, unit="it", mininterval=0.5)
+            self.bar = tqdm(
+                total=total,
+                desc=self.label,
+                unit="it",
+                mininterval=0.5,
+                position=self.position,
+                leave=True,
+            )
         self.bar.total = total
         self.bar.update(done - self.bar.n)
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+        release_bar_position(self.position)
+        self.position = None
 
 
 def _library_versions() -> dict[str, str]:
@@ -124,7 +147,8 @@ def _library_versions() -> dict[str, str]:
     return out
 
 
-def _render(figs: Mapping[str, Figure]) -> dict[str, bytes]:
+def render_figures(figs: Mapping[str, Figure]) -> dict[str, bytes]:
+    """Each figure as PNG bytes (the figures are closed)."""
     import matplotlib.pyplot as plt
 
     out = {}
@@ -147,6 +171,7 @@ def run_stage(  # long: its numpydoc docstring
     parent_run_id: str | None = None,
     progress: bool = True,
     on_progress: ProgressHook | None = None,
+    isolate: bool = False,
 ) -> StageRun:
     """Return ``spec``'s artifact for ``cfg``: from the store, or computed and stored.
 
@@ -171,6 +196,9 @@ def run_stage(  # long: its numpydoc docstring
     on_progress
         Also called with ``(done, total)`` whenever the core function reports progress
         (with or without the bar).
+    isolate
+        Compute in a process of the pipeline's stage pool, if the flow opened one
+        (:mod:`tasks._pool`), so that another stage can compute beside it.
 
     Returns
     -------
@@ -190,8 +218,13 @@ def run_stage(  # long: its numpydoc docstring
             log.info("%s: taken from the artifact store (%s)", tag, store.path(spec.name, key))
         else:
             source = _announce(log, tag, refresh, found)
-            bar = _Bar(spec.name, progress, on_progress)
-            manifest = _compute_and_store(spec, cfg, upstream or {}, store, key, up_keys, bar)
+            isolated = isolate and current_pool() is not None
+            if isolated:
+                log.info("%s: computing in a stage process", tag)
+            bar = _Bar(spec.name, progress, on_progress, position=bar_position())
+            manifest = _compute_and_store(
+                spec, cfg, upstream or {}, store, key, up_keys, bar, isolated
+            )
             log.info("%s: computed in %.1f s and stored", tag, manifest["compute_seconds"])
     if parent_run_id is not None:
         from tasks.tracking import Tracker
@@ -199,7 +232,8 @@ def run_stage(  # long: its numpydoc docstring
         up = dict(upstream or {})
         tracker = tracker or Tracker()
         track = spec.track
-        tracker.log_stage(
+        log_it = functools.partial(
+            tracker.log_stage,
             parent_run_id,
             manifest,
             source=source,
@@ -209,6 +243,11 @@ def run_stage(  # long: its numpydoc docstring
             mlflow_tables=spec.mlflow_tables,
             extra=(lambda run_id: track(tracker, run_id, manifest, cfg, up)) if track else None,
         )
+        pool = current_pool()
+        if pool is not None:  # stages side by side: the logging must not hold up the next
+            pool.defer(log_it, f"MLflow logging of {tag}")
+        else:
+            log_it()
     return StageRun(manifest=manifest, source=source, seconds=time.perf_counter() - t0)
 
 
@@ -237,15 +276,21 @@ def _compute_and_store(
     key: str,
     up_keys: Mapping[str, str],
     bar: _Bar,
+    isolate: bool,
 ) -> Manifest:
     up = load_upstream(spec, upstream, store)
+    pool = current_pool() if isolate else None
     t0 = time.perf_counter()
     try:
-        output = spec.compute(cfg, up, bar)
+        if pool is not None:
+            output, figures, seconds = pool.compute(spec.name, cfg, up.tables, up.blobs, bar)
+        else:
+            output = spec.compute(cfg, up, bar)
+            seconds = time.perf_counter() - t0
     finally:
         bar.close()
-    seconds = time.perf_counter() - t0
-    figures = _render(spec.figures(output, cfg, up)) if spec.figures is not None else {}
+    if pool is None:
+        figures = render_figures(spec.figures(output, cfg, up)) if spec.figures else {}
     extra: dict[str, object] = {
         "compute_seconds": round(seconds, 3),
         "config_hash": cfg.config_hash(),

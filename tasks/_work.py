@@ -11,23 +11,37 @@ import os
 
 from ilcirl_core.config import ConfigError, ExperimentConfig
 
-#: environment variable: processes that train the seeds of stages 5 and 6 in parallel
+#: environment variable: processes a pipeline run computes in (stages side by side, seeds)
 WORKERS_ENV = "ILCIRL_WORKERS"
 
 
-def seed_workers(cfg: ExperimentConfig) -> int:
-    """Processes for the seeds of stages 5 and 6: ``ILCIRL_WORKERS`` (default 1), at most
-    one per seed. The results do not depend on it, so it is not part of the stage key.
+def pipeline_workers() -> int:
+    """Processes a pipeline run computes in: ``ILCIRL_WORKERS``, default the cores this
+    process may use. Independent stages run side by side in that many processes, and the
+    seeds of stages 5 and 6 are spread over them. The results do not depend on it, so it
+    is not part of any stage key.
 
     Raises
     ------
     ConfigError
         If ``ILCIRL_WORKERS`` is not a positive integer.
     """
-    raw = os.environ.get(WORKERS_ENV, "").strip() or "1"
+    raw = os.environ.get(WORKERS_ENV, "").strip() or str(len(os.sched_getaffinity(0)))
     if not raw.isdigit() or int(raw) < 1:
         raise ConfigError(f"{WORKERS_ENV}={raw!r}: must be a positive integer (processes)")
-    return min(int(raw), len(cfg.online.seeds))
+    return int(raw)
+
+
+def seed_workers(cfg: ExperimentConfig) -> int:
+    """Processes for the seeds of stages 5 and 6: :func:`pipeline_workers`, at most one per
+    seed (1 inside a stage process, where the other processes are busy with other stages).
+
+    Raises
+    ------
+    ConfigError
+        If ``ILCIRL_WORKERS`` is not a positive integer.
+    """
+    return min(pipeline_workers(), len(cfg.online.seeds))
 
 
 def evaluation_points(cfg: ExperimentConfig) -> int:

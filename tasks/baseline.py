@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from ilcirl_core.config import ExperimentConfig
-from ilcirl_core.stages import STAGE_READS, Progress, StageOutput, model_plant, run_baseline
+from ilcirl_core.stages import STAGE_READS, Progress, StageOutput, model_plant
 from tasks._prefect import stage_task
 from tasks._stage import StageSpec, Upstream
 from tasks._work import baseline_steps, seed_workers
@@ -15,6 +15,8 @@ if TYPE_CHECKING:
 
 
 def _compute(cfg: ExperimentConfig, upstream: Upstream, progress: Progress) -> StageOutput:
+    from ilcirl_core.stages import run_baseline
+
     up = upstream.tables
     return run_baseline(cfg, up["rto"], up["ltv"], progress=progress, workers=seed_workers(cfg))
 

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 from ilcirl_core.config import ExperimentConfig
-from ilcirl_core.stages import Progress, StageOutput, model_plant, run_compare
+from ilcirl_core.stages import Progress, StageOutput, model_plant
 from tasks._prefect import stage_task
 from tasks._stage import StageSpec, Upstream
 
@@ -35,6 +35,8 @@ _EVALUATION_COLUMNS = (
 
 
 def _compute(cfg: ExperimentConfig, upstream: Upstream, progress: Progress) -> StageOutput:
+    from ilcirl_core.stages import run_compare
+
     return run_compare(upstream.tables["online"], upstream.tables["baseline"])
 
 

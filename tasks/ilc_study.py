@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 from ilcirl_core.config import ExperimentConfig
-from ilcirl_core.stages import STAGE_READS, Progress, StageOutput, model_plant, run_ilc_study
+from ilcirl_core.stages import STAGE_READS, Progress, StageOutput, model_plant
 from tasks._prefect import stage_task
 from tasks._stage import StageSpec, Upstream
 
@@ -28,6 +28,8 @@ _SUMMARY_COLUMNS = (
 
 
 def _compute(cfg: ExperimentConfig, upstream: Upstream, progress: Progress) -> StageOutput:
+    from ilcirl_core.stages import run_ilc_study
+
     up = upstream.tables
     return run_ilc_study(cfg, up["rto"], up["ltv"], progress=progress)
 

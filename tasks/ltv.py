@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 from ilcirl_core.config import ExperimentConfig
-from ilcirl_core.stages import STAGE_READS, Progress, StageOutput, run_ltv
+from ilcirl_core.stages import STAGE_READS, Progress, StageOutput
 from tasks._prefect import stage_task
 from tasks._stage import StageSpec, Upstream
 
@@ -16,6 +16,8 @@ if TYPE_CHECKING:
 
 
 def _compute(cfg: ExperimentConfig, upstream: Upstream, progress: Progress) -> StageOutput:
+    from ilcirl_core.stages import run_ltv
+
     return run_ltv(cfg, upstream.tables["rto"])
 
 

@@ -103,6 +103,23 @@ def log_files(client: Any, run_id: str, paths: Iterable[Path], folder: str | Non
         client.log_artifact(run_id, str(path), folder)
 
 
+def log_stage_scalars(
+    client: Any, run_id: str, manifest: Manifest, more: Iterable[Any] = ()
+) -> None:
+    """Log with ``client`` a stage's scalar metrics (step 0), its compute time and the
+    config fields it reads as params, with ``more`` metrics, in one batch."""
+    from mlflow.entities import Metric, Param
+
+    now = int(time.time() * 1000)
+    metrics = [
+        Metric(k, float(v), now, 0) for k, v in manifest.get("metrics", {}).items() if v is not None
+    ]
+    if "compute_seconds" in manifest:
+        metrics.append(Metric("compute_seconds", float(manifest["compute_seconds"]), now, 0))
+    params = [Param(k, v) for k, v in flatten(manifest["config"]).items()]
+    client.log_batch(run_id, metrics=[*metrics, *more], params=params)
+
+
 def log_stage_contents(
     client: Any, run_id: str, manifest: Manifest, store: ArtifactStore | ObjectStore, computed: bool
 ) -> None:
@@ -122,21 +139,15 @@ def log_stage_contents(
     computed
         Whether the stage was computed in this run (not taken from the store).
     """
-    from mlflow.entities import Metric, Param
+    from mlflow.entities import Metric
 
     now = int(time.time() * 1000)
-    metrics = [
-        Metric(k, float(v), now, 0) for k, v in manifest.get("metrics", {}).items() if v is not None
-    ]
     series = store.load_series(manifest)
-    metrics += [
+    metrics = [
         Metric(str(m), float(v), now, int(s))
         for s, m, v in series[["step", "metric", "value"]].itertuples(index=False)
     ]
-    if "compute_seconds" in manifest:
-        metrics.append(Metric("compute_seconds", float(manifest["compute_seconds"]), now, 0))
-    params = [Param(k, v) for k, v in flatten(manifest["config"]).items()]
-    client.log_batch(run_id, metrics=metrics, params=params)
+    log_stage_scalars(client, run_id, manifest, metrics)
     client.log_artifact(run_id, str(store.folder(manifest) / "manifest.json"))
     log_files(client, run_id, store.file_paths(manifest, "figures/"), "figures")
     if computed:

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 from ilcirl_core.config import ExperimentConfig
-from ilcirl_core.stages import STAGE_READS, Progress, StageOutput, model_plant, run_online
+from ilcirl_core.stages import STAGE_READS, Progress, StageOutput, model_plant
 from tasks._prefect import stage_task
 from tasks._stage import StageSpec, Upstream
 from tasks._work import online_steps, seed_workers
@@ -19,6 +19,8 @@ if TYPE_CHECKING:
 
 
 def _compute(cfg: ExperimentConfig, upstream: Upstream, progress: Progress) -> StageOutput:
+    from ilcirl_core.stages import run_online
+
     up, agent = upstream.tables, dict(upstream.blobs["pretrain"])
     return run_online(
         cfg,

@@ -25,8 +25,6 @@ import urllib.request
 from collections.abc import Iterator
 from typing import Any
 
-import prefect
-
 from tasks import _locks
 from tasks._supervise import Supervised, stop_children
 from tasks.settings import get_settings
@@ -95,6 +93,8 @@ def start_temporary_server(timeout_s: float | None = None) -> tuple[Supervised, 
         **get_current_settings().to_environment_variables(exclude_unset=True),
     }
     env.pop("PREFECT_API_URL", None)
+    import prefect
+
     for _ in range(3):  # a port taken between choosing and binding: try another one
         port = _free_port()
         url = f"http://127.0.0.1:{port}/api"
@@ -147,6 +147,7 @@ def prefect_api(timeout_s: float | None = None) -> Iterator[str]:
     PrefectApiError
         If the configured API does not answer, or the temporary server does not start.
     """
+    import prefect
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
     configured = os.environ.get("PREFECT_API_URL", "").strip()

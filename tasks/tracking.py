@@ -31,7 +31,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from tasks import _locks
-from tasks.mlflow_logging import flatten, log_datasets, log_files, log_stage_contents
+from tasks.mlflow_logging import (
+    flatten,
+    log_datasets,
+    log_files,
+    log_stage_contents,
+    log_stage_scalars,
+)
 from tasks.settings import Settings, get_settings
 from tasks.store import ArtifactStore, Manifest
 
@@ -47,6 +53,8 @@ EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 EXPERIMENT_KIND_ML = "custom_model_development"
 #: run tag: the liveness lock of the process that created the run
 ALIVE_TAG = "ilcirl.alive"
+#: run tag of a store hit: the run that computed its artifact (and logged its contents)
+COMPUTED_BY_TAG = "ilcirl.computed_by_run"
 
 
 class TrackingError(RuntimeError):
@@ -331,10 +339,16 @@ class Tracker:
 
         Params are the config fields the stage reads; metrics the manifest's scalars (step
         0) and the series table (``step=`` per batch/episode); artifacts the manifest and the
-        figures, plus the Parquet tables and blobs when the stage was computed in this run
-        (a store hit points at the artifact folder instead of copying it again). Dataset
-        inputs: every table the stage produced and every table of its upstream stages
-        (:func:`tasks.mlflow_logging.log_datasets`).
+        figures, plus the Parquet tables and blobs when the stage was computed in this run.
+        Dataset inputs: every table the stage produced and every table of its upstream
+        stages (:func:`tasks.mlflow_logging.log_datasets`).
+
+        A store hit whose artifact was computed by a run of this tracking store gets only
+        its tags, params and scalar metrics, and a link to that run (tag
+        ``ilcirl.computed_by_run`` and the run's note): the series, figures, datasets and
+        model are that run's, and logging them again would cost seconds per stage. A hit
+        computed elsewhere (another tracking store sharing the artifact store) is logged
+        in full.
 
         Parameters
         ----------
@@ -360,7 +374,7 @@ class Tracker:
             ``extra(run_id)``: more logging before the run is closed; an exception in it is
             logged as a warning (tag ``ilcirl.extra_failed``), the run still finishes.
         """
-        from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
+        from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_RUN_NOTE
 
         stage, key = manifest["stage"], manifest["key"]
         computed = source in ("computed", "recomputed")
@@ -380,8 +394,16 @@ class Tracker:
             **({"config_hash": config_hash} if config_hash else {}),
             **dict(tags or {}),
         }
+        origin = None if computed else self.computing_run(key)
+        if origin is not None:
+            all_tags[COMPUTED_BY_TAG] = origin
+            all_tags[MLFLOW_RUN_NOTE] = self._link_note(origin)
         run = self.client.create_run(self.experiment_id(), tags=all_tags, run_name=stage)
         run_id = run.info.run_id
+        if origin is not None:  # a store hit: scalars and params here, the rest over there
+            log_stage_scalars(self.client, run_id, manifest)
+            self.client.set_terminated(run_id, status="FINISHED")
+            return run_id
         try:
             log_stage_contents(self.client, run_id, manifest, store, computed)
             log_datasets(self.client, run_id, manifest, store, upstream or {})
@@ -402,6 +424,24 @@ class Tracker:
                 self.client.set_tag(run_id, "ilcirl.extra_failed", f"{type(err).__name__}: {err}")
         self.client.set_terminated(run_id, status="FINISHED")
         return run_id
+
+    def computing_run(self, key: str) -> str | None:
+        """The latest run of this store that computed the artifact ``key``, if any."""
+        runs = self.client.search_runs(
+            [self.experiment_id()],
+            f"tags.artifact_key = '{key}' and tags.cache_hit = 'false' "
+            "and attributes.status = 'FINISHED'",
+            max_results=1,
+            order_by=["attributes.start_time DESC"],
+        )
+        return runs[0].info.run_id if runs else None
+
+    def _link_note(self, origin: str) -> str:
+        where = f"#/experiments/{self.experiment_id()}/runs/{origin}"
+        return (
+            "Taken from the artifact store. Its series, figures, tables, datasets and model "
+            f"are logged with the run that computed it: [{origin}]({where})."
+        )
 
     def log_files(self, run_id: str, paths: Iterable[Path], folder: str | None = None) -> None:
         """Copy files into a run's artifacts (under ``folder``)."""

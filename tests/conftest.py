@@ -36,6 +36,9 @@ for _var in (
 ):
     os.environ.pop(_var, None)
 os.environ["PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"] = "120"
+# in-process flow runs compute one stage after the other (no stage processes to spawn);
+# the side-by-side path is tested on its own (tests/test_flow.py, tests/test_processes.py)
+os.environ["ILCIRL_WORKERS"] = "1"
 
 from tasks.settings import apply_prefect_env  # noqa: E402  (must follow the env set-up)
 

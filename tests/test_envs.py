@@ -438,3 +438,14 @@ def test_shield_keeps_an_unsafe_agent_inside_the_constraints(ctx):
     assert out[False]["violations"] > 0 and out[False]["shield_steps"] == 0
     assert out[True]["violations"] == 0 and out[True]["shield_steps"] > 0
     assert 0 < out[True]["theta_mean"] <= 1  # θ = 1 on the replaced steps only
+
+
+@pytest.mark.parametrize("kind", ["pretrain", "fusion", "plant"])
+def test_a_non_finite_action_is_refused_at_the_step(ctx, kind):
+    """A diverged policy stops at the step that received its NaN, with the step named
+    (torch's argument checks of distributions are off in training)."""
+    env = make(ctx, kind, seed=2)
+    env.reset(seed=2)
+    env.step(np.array([0.0], np.float32))
+    with pytest.raises(ValueError, match=r"step 1: the agent's action \[nan\] is not finite"):
+        env.step(np.array([np.nan], np.float32))

@@ -185,3 +185,124 @@ def test_two_processes_one_data_folder(tmp_path: Path) -> None:
     assert [p.info.status for p in parents] == ["FINISHED", "FINISHED"]
     for p in parents:
         assert set(_children(client, exp_id, p.info.run_id)) == set(stages)
+
+
+# ------------------------------------------------------------- stages side by side
+#: wall-clock measurements (columns, metrics): the only outputs that differ between runs
+_TIMING = ("wall_s", "time_s")
+
+
+def _timing(name: str) -> bool:
+    return any(t in name for t in _TIMING)
+
+
+def _manifests(data: Path) -> dict[tuple[str, str], dict]:
+    import json
+
+    out = {}
+    for m in (data / "artifacts").glob("*/*/manifest.json"):
+        d = json.loads(m.read_text())
+        out[(d["stage"], d["key"])] = d | {"folder": m.parent}
+    return out
+
+
+def _assert_same_but_timing(a: dict, b: dict) -> None:
+    """Two manifests of one key: the same files, figures, blobs and metrics; a table whose
+    checksum differs differs only in wall-clock columns (or series rows)."""
+    import pandas as pd
+
+    assert a["figures"] == b["figures"] and a["blobs"] == b["blobs"]
+    assert {k: v for k, v in a["metrics"].items() if not _timing(k)} == {
+        k: v for k, v in b["metrics"].items() if not _timing(k)
+    }
+    assert set(a["files"]) == set(b["files"])
+    for name in a["files"]:
+        if a["files"][name] == b["files"][name]:
+            continue
+        assert name.endswith(".parquet"), name
+        ta, tb = (pd.read_parquet(m["folder"] / name) for m in (a, b))
+        if "metric" in ta.columns:  # a long series: its timing rows may differ
+            ta, tb = (t[~t["metric"].map(_timing)].reset_index(drop=True) for t in (ta, tb))
+        keep = [c for c in ta.columns if not _timing(c)]
+        assert keep != list(ta.columns) or "metric" in ta.columns, name
+        pd.testing.assert_frame_equal(ta[keep], tb[keep], check_exact=True, obj=name)
+
+
+def _intervals(log: str) -> dict[str, tuple[float, float]]:
+    """``stage: (start, end)`` of the stages a run computed in its stage processes."""
+    import datetime as dt
+    import re
+
+    def when(line: str) -> float:
+        stamp = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3})", line)
+        assert stamp, line
+        return dt.datetime.strptime(stamp[1], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+    start, end = {}, {}
+    for line in log.splitlines():
+        m = re.search(r" (\w+) \[[0-9a-f]{12}\]: (computing in a stage process|computed in)", line)
+        if m:
+            (start if m[2].startswith("computing") else end)[m[1]] = when(line)
+    return {s: (start[s], end[s]) for s in start if s in end}
+
+
+@pytest.mark.slow
+def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect(
+    tmp_path: Path,
+) -> None:
+    """The pipeline with two stage processes leaves the artifacts of the sequential run
+    (same keys; same files but for wall-clock times), its independent stages did overlap,
+    and a run that finds everything in the store records itself without Prefect."""
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_", "MLFLOW_"))
+    }
+    cmd = [str(ILCIRL), "run", "--config", str(QUICK)]
+    logs = {}
+    for workers in ("1", "2"):
+        run_env = env | {"ILCIRL_DATA_DIR": str(tmp_path / workers), "ILCIRL_WORKERS": workers}
+        res = subprocess.run(cmd, env=run_env, capture_output=True, text=True, timeout=900)
+        logs[workers] = res.stdout + res.stderr
+        assert res.returncode == 0, logs[workers][-3000:]
+    assert "side by side" not in logs["1"]
+    side = "computing ['baseline', 'compare', 'ilc_study', 'online', 'pretrain'] side by side"
+    assert f"{side} in 2 processes" in logs["2"]
+    spans = _intervals(logs["2"])
+    assert {"ilc_study", "pretrain", "online", "baseline", "compare"} <= set(spans)
+    overlap = [
+        (a, b)
+        for a in spans
+        for b in spans
+        if a < b and spans[a][0] < spans[b][1] and spans[b][0] < spans[a][1]
+    ]
+    assert overlap, spans
+
+    one, two = _manifests(tmp_path / "1"), _manifests(tmp_path / "2")
+    assert set(one) == set(two) and len(one) == len(PIPELINE)
+    for k in one:
+        _assert_same_but_timing(one[k], two[k])
+
+    warm_env = env | {"ILCIRL_DATA_DIR": str(tmp_path / "2")}
+    warm = subprocess.run(cmd, env=warm_env, capture_output=True, text=True, timeout=300)
+    out = warm.stdout + warm.stderr
+    assert warm.returncode == 0, out[-3000:]
+    assert "no temporary Prefect server" in out and "temporary Prefect server on" not in out
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{tmp_path / '2'}/mlflow.db")
+    exp = client.get_experiment_by_name("ilcirl").experiment_id
+    parents = client.search_runs([exp], "tags.kind = 'pipeline'", order_by=["start_time ASC"])
+    assert len(parents) == 2 and all(p.info.status == "FINISHED" for p in parents)
+    cold, hot = (_children(client, exp, p.info.run_id) for p in parents)
+    assert set(hot) == set(PIPELINE)
+    for s in PIPELINE:
+        assert hot[s].data.tags["cache_hit"] == "true"
+        assert hot[s].data.tags["ilcirl.computed_by_run"] == cold[s].info.run_id
+        assert cold[s].info.run_id in hot[s].data.tags["mlflow.note.content"]
+        manifest = two[(s, hot[s].data.tags["artifact_key"])]
+        scalars = {k for k, v in manifest["metrics"].items() if v is not None}
+        assert scalars <= set(hot[s].data.metrics)  # the scalars are there to compare runs
+    # the per-batch series stays with the computing run (logged once, not per warm run)
+    series = "hierarchical/product_error"
+    assert len(client.get_metric_history(cold["ilc_study"].info.run_id, series)) > 1
+    assert client.get_metric_history(hot["ilc_study"].info.run_id, series) == []
+    assert parents[1].data.tags["prefect_flow_run_id"].startswith("none")

@@ -1,4 +1,5 @@
-"""Child servers die with their parent; runs of killed processes are marked at the next start.
+"""Child servers and stage processes die with their parent; runs of killed processes are
+marked at the next start.
 
 Each test runs the installed ``ilcirl`` script in a subprocess on a data folder of its own
 and kills it the way the OOM killer or a user would.
@@ -32,6 +33,7 @@ def _env(data: Path) -> dict[str, str]:
         k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_", "MLFLOW_"))
     }
     env["ILCIRL_DATA_DIR"] = str(data)
+    env["ILCIRL_WORKERS"] = "2"  # stage processes, whatever the machine's cores
     return env
 
 
@@ -103,7 +105,8 @@ def test_kill_9_of_the_main_process_leaves_no_server_and_the_next_run_marks_it(
     )
     started.append(proc)
     port = int(_lines_until(proc, r"temporary Prefect server on http://127\.0\.0\.1:(\d+)", 120)[1])
-    _lines_until(proc, r"not in store, computing", 180)  # a stage is computing now
+    # stages compute in stage processes now (two cores by default), beside each other
+    _lines_until(proc, r"computing in a stage process", 180)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     gone, left = _wait_gone(port, data)

@@ -285,3 +285,20 @@ def test_bc_reaches_interior_of_flow_range(cfg):
     assert np.mean(np.abs(flows - u[:40])) < 0.1  # L/s
     assert flows.max() > 1.0 and np.all(flows > -0.2)
     assert float(m.policy.log_std.detach()[0]) == -1.5
+
+
+def test_policy_mean_is_sb3s_distribution_mean_with_its_gradients(cfg):
+    """The short mean path gives the values and gradients of SB3's ``get_distribution``."""
+    from ilcirl_core.rl.imitation import policy_mean
+
+    m = ppo.make_ppo(cfg, TrackEnv(), seed=3)
+    obs = th.as_tensor(np.random.default_rng(3).normal(size=(32, 4)).astype(np.float32))
+    params = list(m.policy.parameters())
+    ours = policy_mean(m.policy, obs)
+    theirs = m.policy.get_distribution(obs).distribution.mean
+    assert th.equal(ours, theirs)
+    g_ours = th.autograd.grad((ours**2).sum(), params, allow_unused=True)
+    g_theirs = th.autograd.grad((theirs**2).sum(), params, allow_unused=True)
+    for a, b in zip(g_ours, g_theirs, strict=True):
+        assert (a is None and b is None) or th.equal(a, b)
+    assert any(g is not None for g in g_ours)

@@ -1,11 +1,14 @@
-"""The seed-process setting of stages 5 and 6 (``ILCIRL_WORKERS``)."""
+"""The process settings of a pipeline run (``ILCIRL_WORKERS``) and which stages can run
+side by side."""
 
 from __future__ import annotations
 
 import pytest
 
+from flows.registry import EXPLORATION, PIPELINE, load_stages
 from ilcirl_core.config import ConfigError, load_config
-from tasks._work import seed_workers
+from tasks._pool import concurrent_stages
+from tasks._work import pipeline_workers, seed_workers
 from tests.conftest import REPO
 
 
@@ -13,9 +16,15 @@ def _cfg(seeds: str):  # type: ignore[no-untyped-def]
     return load_config(REPO / "configs" / "quick.yaml", [f"online.seeds={seeds}"])
 
 
-def test_default_is_one_and_never_more_than_the_seeds(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_default_is_the_cores_and_never_more_than_the_seeds(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import os
+
     monkeypatch.delenv("ILCIRL_WORKERS", raising=False)
-    assert seed_workers(_cfg("[0, 1, 2]")) == 1
+    cores = len(os.sched_getaffinity(0))
+    assert pipeline_workers() == cores
+    assert seed_workers(_cfg("[0, 1, 2]")) == min(cores, 3)
     monkeypatch.setenv("ILCIRL_WORKERS", "8")
     assert seed_workers(_cfg("[0, 1, 2]")) == 3
     assert seed_workers(_cfg("[4]")) == 1
@@ -26,3 +35,25 @@ def test_a_bad_value_names_the_variable(monkeypatch: pytest.MonkeyPatch, raw: st
     monkeypatch.setenv("ILCIRL_WORKERS", raw)
     with pytest.raises(ConfigError, match="ILCIRL_WORKERS"):
         seed_workers(_cfg("[0, 1]"))
+
+
+def _graph(names: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
+    return {st.spec.name: st.spec.upstream for st in load_stages(names)}
+
+
+def test_the_pipeline_runs_three_branches_side_by_side_after_ltv() -> None:
+    graph = _graph(PIPELINE)
+    side, width = concurrent_stages(list(PIPELINE), graph)
+    assert side == {"ilc_study", "pretrain", "online", "baseline", "compare"}
+    assert width == 3  # ilc_study, pretrain -> online, baseline
+    # what is in the store does not count: with rto..pretrain stored, online || baseline
+    assert concurrent_stages(["online", "baseline", "compare"], graph) == (
+        {"online", "baseline"},
+        2,
+    )
+    assert concurrent_stages(["rto", "ltv"], graph) == (set(), 1)
+
+
+def test_a_chain_of_stages_has_nothing_side_by_side() -> None:
+    assert concurrent_stages(list(EXPLORATION), _graph(EXPLORATION)) == (set(), 1)
+    assert concurrent_stages([], {}) == (set(), 0)

@@ -180,6 +180,8 @@ class BatchEnv(gym.Env[np.ndarray, np.ndarray]):
             raise RuntimeError("the batch is over; call reset()")
         t = self._t
         raw = np.asarray(action, float).reshape(-1)
+        if not np.isfinite(raw).all():  # a diverged policy: say so here, not in the plant
+            raise ValueError(f"step {t}: the agent's action {raw} is not finite")
         a_raw_input = spaces.input_from_raw(raw, self.u_lb, self.u_ub)  # unclipped
         a = np.clip(a_raw_input, self.u_lb, self.u_ub)
         u_ilc = self._u_ilc

@@ -2,7 +2,7 @@
 
 SB3 has no pretraining (and the ``imitation`` package pins an older SB3 and gymnasium),
 so the policy mean is fitted directly: mean-squared error of
-``policy.get_distribution(obs).distribution.mean`` against the raw targets
+the policy mean (:func:`ilcirl_core.rl.imitation.policy_mean`) against the raw targets
 ``raw_from_input(u_ILC)``. Only the mean path is trained; the log-std is left as it is
 (BC does not fit the spread).
 """

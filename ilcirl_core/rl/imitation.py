@@ -12,7 +12,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.distributions import DiagGaussianDistribution
+from stable_baselines3.common.policies import ActorCriticPolicy, BaseModel
 from stable_baselines3.common.utils import explained_variance
 
 if TYPE_CHECKING:
@@ -20,11 +21,16 @@ if TYPE_CHECKING:
 
 
 def policy_mean(policy: ActorCriticPolicy, obs: th.Tensor) -> th.Tensor:
-    """The Gaussian policy's mean (raw action units, unclipped) at ``obs``."""
-    dist = policy.get_distribution(obs).distribution
-    if not isinstance(dist, th.distributions.Normal):
-        raise TypeError(f"a Gaussian policy is needed, got {type(dist).__name__}")
-    return dist.mean
+    """The Gaussian policy's mean (raw action units, unclipped) at ``obs``.
+
+    The mean path of ``policy.get_distribution(obs)`` (features, actor network, action
+    layer) without building the distribution, whose spread and argument checks cost more
+    than the small network here; the values and gradients are the same.
+    """
+    if not isinstance(policy.action_dist, DiagGaussianDistribution):
+        raise TypeError(f"a Gaussian policy is needed, got {type(policy.action_dist).__name__}")
+    features = BaseModel.extract_features(policy, obs, policy.pi_features_extractor)  # as SB3
+    return policy.action_net(policy.mlp_extractor.forward_actor(features))
 
 
 def imitation_loss(policy: ActorCriticPolicy, obs: th.Tensor, targets: th.Tensor) -> th.Tensor:

@@ -18,7 +18,9 @@ stage           function                                    module
 ==============  ==========================================  ================================
 """
 
-from ilcirl_core.stages import compare, ilc_study, ltv, online, pretrain, rto, studies
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
+
 from ilcirl_core.stages._common import (
     Progress,
     StageOutput,
@@ -27,25 +29,44 @@ from ilcirl_core.stages._common import (
     model_plant,
     true_plant,
 )
-from ilcirl_core.stages.compare import run_compare
-from ilcirl_core.stages.ilc_study import run_ilc_study
-from ilcirl_core.stages.ltv import context, ltv_from_tables, run_ltv
-from ilcirl_core.stages.online import run_baseline, run_online
-from ilcirl_core.stages.pretrain import run_pretrain
-from ilcirl_core.stages.rto import nominal_from_tables, run_rto
-from ilcirl_core.stages.studies import compare_agent_vs_informer, run_exploration_study
+from ilcirl_core.stages.reads import STAGE_READS
 
-#: top-level config fields each stage reads (and whose values key its artifact)
-STAGE_READS: dict[str, tuple[str, ...]] = {
-    "rto": rto.READS,
-    "ltv": ltv.READS,
-    "ilc_study": ilc_study.READS,
-    "pretrain": pretrain.READS,
-    "online": online.READS,
-    "baseline": online.READS,
-    "compare": compare.READS,
-    "exploration": studies.READS,
+#: the stage functions, imported on first use: they import torch, SB3 and CasADi, which
+#: keying, planning and reading a stage never need
+_LAZY: dict[str, str] = {
+    "run_rto": "rto",
+    "nominal_from_tables": "rto",
+    "run_ltv": "ltv",
+    "context": "ltv",
+    "ltv_from_tables": "ltv",
+    "run_ilc_study": "ilc_study",
+    "run_pretrain": "pretrain",
+    "run_online": "online",
+    "run_baseline": "online",
+    "run_compare": "compare",
+    "run_exploration_study": "studies",
+    "compare_agent_vs_informer": "studies",
 }
+
+if TYPE_CHECKING:
+    from ilcirl_core.stages.compare import run_compare
+    from ilcirl_core.stages.ilc_study import run_ilc_study
+    from ilcirl_core.stages.ltv import context, ltv_from_tables, run_ltv
+    from ilcirl_core.stages.online import run_baseline, run_online
+    from ilcirl_core.stages.pretrain import run_pretrain
+    from ilcirl_core.stages.rto import nominal_from_tables, run_rto
+    from ilcirl_core.stages.studies import compare_agent_vs_informer, run_exploration_study
+
+
+def __getattr__(name: str) -> Any:
+    """The stage functions of :data:`_LAZY`, imported when first asked for."""
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "STAGE_READS",

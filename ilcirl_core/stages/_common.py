@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
 from ilcirl_core.config import ExperimentConfig
-from ilcirl_core.plant import BatchPlant
-from ilcirl_core.plant_registry import build_plant
-from ilcirl_core.simulate import Simulator
+
+if TYPE_CHECKING:  # the plants import CasADi: only when a stage builds one
+    from ilcirl_core.plant import BatchPlant
+    from ilcirl_core.simulate import Simulator
 
 #: a stage's named tables
 Tables = dict[str, pd.DataFrame]
@@ -57,14 +58,20 @@ class StageOutput:
 
 def model_plant(cfg: ExperimentConfig) -> BatchPlant:
     """The controller's model of the plant: the ``plant`` section as it is."""
+    from ilcirl_core.plant_registry import build_plant
+
     return build_plant(cfg.plant)
 
 
 def true_plant(cfg: ExperimentConfig) -> BatchPlant:
     """The plant the informer and agents act on (``disturbance.plant_overrides`` mismatch)."""
+    from ilcirl_core.plant_registry import build_plant
+
     return build_plant(cfg.plant, cfg.disturbance.plant_overrides)
 
 
 def make_simulator(cfg: ExperimentConfig, plant: BatchPlant) -> Simulator:
     """The batch-grid simulator of ``plant`` under ``cfg.time``."""
+    from ilcirl_core.simulate import Simulator
+
     return Simulator(plant, cfg.dt, cfg.time.steps, cfg.time.rk4_substeps)

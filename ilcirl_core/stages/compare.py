@@ -11,9 +11,10 @@ import pandas as pd
 from ilcirl_core.metrics import window_stats
 from ilcirl_core.stages._common import StageOutput, Tables
 from ilcirl_core.stages.online import COMPARISON_METRICS
+from ilcirl_core.stages.reads import STAGE_READS
 
 #: top-level config fields the stage reads: none (its upstream keys say everything)
-READS: tuple[str, ...] = ()
+READS: tuple[str, ...] = STAGE_READS["compare"]
 #: the order methods appear in tables
 METHODS = ("ilcirl", "ppo", "informer")
 

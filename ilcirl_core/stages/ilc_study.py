@@ -23,9 +23,10 @@ from ilcirl_core.plant import BatchPlant, FloatArray
 from ilcirl_core.simulate import Simulator
 from ilcirl_core.stages._common import Progress, StageOutput, Tables
 from ilcirl_core.stages.ltv import context
+from ilcirl_core.stages.reads import STAGE_READS
 
 #: top-level config fields the stage reads (and whose values key its artifact)
-READS: tuple[str, ...] = ("plant", "time", "rto", "disturbance", "ilc", "seed")
+READS: tuple[str, ...] = STAGE_READS["ilc_study"]
 #: controllers compared by the study, with the informer mode they use (None: open loop)
 STUDY_MODES: dict[str, str | None] = {
     "hierarchical": "both",

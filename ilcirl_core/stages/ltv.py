@@ -16,10 +16,11 @@ from ilcirl_core.stages._common import (
     model_plant,
     true_plant,
 )
+from ilcirl_core.stages.reads import STAGE_READS
 from ilcirl_core.stages.rto import nominal_from_tables
 
 #: top-level config fields the stage reads (and whose values key its artifact)
-READS: tuple[str, ...] = ("plant", "time", "rto", "ltv")
+READS: tuple[str, ...] = STAGE_READS["ltv"]
 
 
 def run_ltv(cfg: ExperimentConfig, rto: Tables) -> StageOutput:

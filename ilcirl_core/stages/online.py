@@ -31,9 +31,10 @@ from ilcirl_core.simulate import Simulator
 from ilcirl_core.stages._common import Progress, StageOutput, Tables, model_plant
 from ilcirl_core.stages.ltv import context
 from ilcirl_core.stages.pretrain import pairs_from_table
+from ilcirl_core.stages.reads import STAGE_READS
 
 #: top-level config fields the stages read (and whose values key their artifacts)
-READS: tuple[str, ...] = ("plant", "time", "rto", "disturbance", "ilc", "ppo", "online")
+READS: tuple[str, ...] = STAGE_READS["online"]
 #: metrics of the per-episode tables that the comparison windows summarize
 COMPARISON_METRICS: tuple[str, ...] = (
     "mse_tracked",

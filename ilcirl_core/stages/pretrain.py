@@ -27,18 +27,10 @@ from ilcirl_core.rl.threads import single_thread
 from ilcirl_core.rl.training import train_episodes, trajectory_table
 from ilcirl_core.stages._common import Progress, StageOutput, Tables
 from ilcirl_core.stages.ltv import context
+from ilcirl_core.stages.reads import STAGE_READS
 
 #: top-level config fields the stage reads (and whose values key its artifact)
-READS: tuple[str, ...] = (
-    "plant",
-    "time",
-    "rto",
-    "disturbance",
-    "ilc",
-    "ppo",
-    "pretrain",
-    "seed",
-)
+READS: tuple[str, ...] = STAGE_READS["pretrain"]
 
 
 @dataclass(frozen=True)

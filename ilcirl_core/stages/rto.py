@@ -9,9 +9,10 @@ from ilcirl_core.config import ExperimentConfig
 from ilcirl_core.plant import BatchPlant
 from ilcirl_core.rto import RTOResult, solve_rto
 from ilcirl_core.stages._common import StageOutput, Tables, make_simulator, model_plant
+from ilcirl_core.stages.reads import STAGE_READS
 
 #: top-level config fields the stage reads (and whose values key its artifact)
-READS: tuple[str, ...] = ("plant", "time", "rto")
+READS: tuple[str, ...] = STAGE_READS["rto"]
 
 
 def run_rto(cfg: ExperimentConfig) -> StageOutput:

@@ -20,11 +20,11 @@ from ilcirl_core.rl.evaluation import evaluate_modes
 from ilcirl_core.rl.threads import single_thread
 from ilcirl_core.stages._common import Progress, StageOutput, Tables
 from ilcirl_core.stages.ltv import context
-from ilcirl_core.stages.online import READS as ONLINE_READS
 from ilcirl_core.stages.online import run_online
+from ilcirl_core.stages.reads import STAGE_READS
 
 #: top-level config fields the exploration stage reads
-READS: tuple[str, ...] = (*ONLINE_READS, "exploration")
+READS: tuple[str, ...] = STAGE_READS["exploration"]
 
 
 def with_online(cfg: ExperimentConfig, **updates: Any) -> ExperimentConfig:

@@ -1,0 +1,119 @@
+"""A run whose every stage is in the store, recorded without Prefect.
+
+When the plan finds every stage of a run in the store (verified) and no Prefect server is
+configured (``PREFECT_API_URL`` unset), ``ilcirl run`` does not start the temporary Prefect
+server: the flow run it would record is thrown away with that server when the run ends,
+and starting it is most of a warm run's time. The MLflow record is the one a flow run
+leaves: one parent run, one child run per stage (linked to the run that computed its
+artifact), the run report. With ``PREFECT_API_URL`` set, the flow runs as always.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from flows.registry import Action, Stage, resolve_config_path, stage_keys
+from ilcirl_core.config import ExperimentConfig, load_config
+from tasks._run import run_stage
+from tasks._stage import default_store
+from tasks.prefect_artifacts import STATE_NAMES
+from tasks.store import Manifest
+from tasks.tracking import Tracker
+
+log = logging.getLogger("ilcirl.pipeline")
+
+#: the parent run's tag ``prefect_flow_run_id`` of a run recorded without Prefect
+NO_FLOW_RUN = "none (every stage from the store, no Prefect server)"
+
+
+def start_parent(
+    tracker: Tracker, cfg: ExperimentConfig, config_path: str, flow_run_id: object
+) -> str:
+    """The pipeline's MLflow parent run (config, hash, git commit, Prefect flow run)."""
+    return tracker.start_pipeline(
+        config=cfg.model_dump(mode="json"),
+        config_hash=cfg.config_hash(),
+        flow_run_id=str(flow_run_id),
+        run_name=f"pipeline-{cfg.name}",
+        tags={"config_name": cfg.name, "config_path": str(config_path)},
+    )
+
+
+def write_report(
+    tracker: Tracker,
+    parent: str,
+    logger: logging.Logger | logging.LoggerAdapter[logging.Logger],
+    publish: Callable[[Path], None] | None = None,
+) -> None:
+    """The run report, from the stored artifacts, logged with the parent run (and handed
+    to ``publish``, e.g. a Prefect link artifact). A report problem is a warning: it must
+    not fail a finished pipeline."""
+    try:
+        from flows.report import build_report
+
+        page = build_report(parent)
+        tracker.client.log_artifact(parent, str(page))
+        if publish is not None:
+            publish(page)
+        logger.info("run report: %s", page)
+    except Exception as err:
+        logger.warning("run report not written: %s: %s", type(err).__name__, err)
+
+
+def all_from_store(plan_rows: Sequence[Any]) -> bool:
+    """Whether a plan (:func:`flows.registry.preview` rows) computes nothing."""
+    return all(r.outcome in ("store", "skip") for r in plan_rows)
+
+
+def run_from_store(
+    config_path: str,
+    overrides: Sequence[str],
+    stages: Sequence[Stage],
+    actions: Mapping[str, Action],
+) -> dict[str, Any]:
+    """Record a run whose every stage is in the store; the result has the shape of
+    :func:`flows.pipeline.pipeline`'s.
+
+    A stage whose artifact went missing or corrupt since the plan was made is computed
+    here, as the flow would (the lookup is repeated under the stage's lock).
+    """
+    cfg = load_config(resolve_config_path(config_path), list(overrides))
+    keys = stage_keys(stages, cfg)
+    store, tracker = default_store(), Tracker()
+    parent = start_parent(tracker, cfg, config_path, NO_FLOW_RUN)
+    manifests: dict[str, Manifest] = {}
+    report: dict[str, dict[str, str]] = {}
+    try:
+        for st in stages:
+            name = st.spec.name
+            if actions[name] == "skip":
+                found = store.lookup(name, keys[name])
+                if found.manifest is not None:
+                    manifests[name] = found.manifest
+                report[name] = {"key": keys[name], "state": "Skipped", "source": found.status}
+                continue
+            up = {u: manifests[u] for u in st.spec.upstream}
+            run = run_stage(st.spec, cfg, up, store=store, tracker=tracker, parent_run_id=parent)
+            manifests[name] = run.manifest
+            state = STATE_NAMES[run.source]
+            report[name] = {"key": run.manifest["key"], "state": state, "source": run.source}
+    except BaseException:
+        tracker.finish(parent, "FAILED")
+        raise
+    ran = [n for n, r in report.items() if r["source"] in ("computed", "recomputed")]
+    write_report(tracker, parent, log)
+    tracker.finish(
+        parent,
+        "FINISHED",
+        tags={"stages_computed": ",".join(ran) or "none", "stages": ",".join(report)},
+    )
+    log.info("pipeline done: computed %s", ran or "nothing (all from the store)")
+    return {
+        "parent_run_id": parent,
+        "experiment_id": tracker.experiment_id(),
+        "config_hash": cfg.config_hash(),
+        "stages": report,
+    }

@@ -1,0 +1,278 @@
+"""Stage processes: independent stages of one pipeline run computed side by side.
+
+The stages' work is Python- and torch-bound, so two stages in two threads of one process
+would share one core. While the pipeline flow has stages that do not depend on each other
+to compute (``ilc_study``, ``pretrain`` → ``online`` and ``baseline`` after ``ltv``), it
+opens a :class:`StagePool` of ``ILCIRL_WORKERS`` processes (``spawn``; each imports the
+stage code while the first stages still compute) and each such stage's core function runs
+in one of them. Everything else stays in the flow's process: the key, the lock, the store
+lookup and write, MLflow and Prefect, and the progress bar, which the worker feeds through
+a queue. The MLflow logging of a finished stage runs in the pool's logging thread, so the
+stages after it start at once; the flow waits for it before the run report. The core
+function is the same call with the same seeds, so the artifact is the same bit for bit as
+when it is computed in the flow's process (tested), wall-clock times aside.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import multiprocessing
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from typing import TYPE_CHECKING, Any
+
+from ilcirl_core.parallel import die_with_parent
+
+if TYPE_CHECKING:
+    from ilcirl_core.config import ExperimentConfig
+    from ilcirl_core.stages import StageOutput
+
+#: the progress queue of a worker process (set by :func:`_start_worker`)
+_WORKER_QUEUE: Any = None
+
+#: the pool the running pipeline flow opened, if any (see :func:`current_pool`)
+_CURRENT: StagePool | None = None
+_CURRENT_LOCK = threading.Lock()
+
+
+def _start_worker(progress: Any) -> None:
+    """Initializer of a worker: progress queue, one process per worker, stop with the parent."""
+    global _WORKER_QUEUE
+    _WORKER_QUEUE = progress
+    os.environ["ILCIRL_WORKERS"] = "1"  # the seeds of a stage run one after the other here
+    die_with_parent()
+
+
+def _warm() -> int:
+    """Import what the stages import (torch, SB3, CasADi, matplotlib) ahead of their turn,
+    and what torch imports on its first optimizer (another second)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import torch
+
+    import ilcirl_core.stages.online
+    import ilcirl_core.stages.pretrain  # noqa: F401
+
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+    return os.getpid()
+
+
+def _compute_in_worker(
+    job: int,
+    name: str,
+    cfg: ExperimentConfig,
+    tables: Mapping[str, Any],
+    blobs: Mapping[str, Any],
+) -> tuple[StageOutput, dict[str, bytes], float]:
+    """A stage's core function and figures in a worker: ``(output, PNG figures, seconds)``."""
+    import importlib
+
+    from tasks._run import render_figures
+    from tasks._stage import Upstream
+
+    spec = importlib.import_module(f"tasks.{name}").SPEC
+    up = Upstream(tables=tables, blobs=blobs)
+
+    def progress(done: int, total: int) -> None:
+        _WORKER_QUEUE.put((job, done, total))
+
+    t0 = time.perf_counter()
+    output = spec.compute(cfg, up, progress)
+    seconds = time.perf_counter() - t0
+    figures = render_figures(spec.figures(output, cfg, up)) if spec.figures is not None else {}
+    return output, figures, seconds
+
+
+class StagePool:
+    """``workers`` spawned processes computing stages; progress relayed to the caller.
+
+    Parameters
+    ----------
+    workers
+        Processes (at least 1).
+    """
+
+    def __init__(self, workers: int) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self.workers = int(workers)
+        self._progress = ctx.Queue()
+        self._pool = ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=ctx,
+            initializer=_start_worker,
+            initargs=(self._progress,),
+        )
+        self._jobs: dict[int, queue.SimpleQueue[tuple[int, int]]] = {}
+        self._ids = itertools.count()
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self._bars: set[int] = set()
+        self._relay = threading.Thread(target=self._relay_progress, daemon=True)
+        self._relay.start()
+        for _ in range(self.workers):  # every worker starts importing now
+            self._pool.submit(_warm)
+        # MLflow logging of finished stages, one at a time (one SQLite writer), off the
+        # critical path: the next stage starts as soon as the artifact is stored
+        self._logging = ThreadPoolExecutor(max_workers=1, thread_name_prefix="stage-logging")
+        self._logged: list[tuple[str, Future[Any]]] = []
+
+    def _relay_progress(self) -> None:
+        while not self._closed.is_set():
+            try:
+                job, done, total = self._progress.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            except (EOFError, OSError, ValueError):  # the queue is closed
+                return
+            with self._lock:
+                inbox = self._jobs.get(job)
+            if inbox is not None:
+                inbox.put((done, total))
+
+    def compute(
+        self,
+        name: str,
+        cfg: ExperimentConfig,
+        tables: Mapping[str, Any],
+        blobs: Mapping[str, Any],
+        progress: Callable[[int, int], None],
+    ) -> tuple[StageOutput, dict[str, bytes], float]:
+        """Compute stage ``name`` in a worker; ``progress`` is called in this thread.
+
+        ``tables`` and ``blobs`` are the upstream stages' (plain dicts). Returns the
+        output, the rendered figures and the compute time; a worker's exception is raised
+        here.
+        """
+        job = next(self._ids)
+        inbox: queue.SimpleQueue[tuple[int, int]] = queue.SimpleQueue()
+        with self._lock:
+            self._jobs[job] = inbox
+        try:
+            fut: Future[Any] = self._pool.submit(
+                _compute_in_worker, job, name, cfg, _plain(tables), _plain(blobs)
+            )
+            while True:
+                try:
+                    progress(*inbox.get(timeout=0.2))
+                except queue.Empty:
+                    if fut.done():
+                        break
+            while not inbox.empty():
+                progress(*inbox.get())
+            return fut.result()
+        finally:
+            with self._lock:
+                self._jobs.pop(job, None)
+
+    def defer(self, fn: Callable[[], object], what: str) -> None:
+        """Run ``fn`` in the logging thread; :meth:`finish_logging` waits for it."""
+        self._logged.append((what, self._logging.submit(fn)))
+
+    def finish_logging(self, raise_errors: bool = True) -> None:
+        """Wait for every deferred call; raise the first one's error (after all ended)."""
+        errors = []
+        for what, fut in self._logged:
+            err = fut.exception()
+            if err is not None:
+                errors.append((what, err))
+        self._logged.clear()
+        if errors and raise_errors:
+            what, err = errors[0]
+            raise RuntimeError(f"{what} failed: {type(err).__name__}: {err}") from err
+
+    def claim_bar(self) -> int:
+        """The lowest terminal line free for a progress bar (release it when done)."""
+        with self._lock:
+            slot = next(i for i in itertools.count() if i not in self._bars)
+            self._bars.add(slot)
+            return slot
+
+    def release_bar(self, slot: int) -> None:
+        """Free a line claimed by :meth:`claim_bar`."""
+        with self._lock:
+            self._bars.discard(slot)
+
+    def close(self) -> None:
+        """Stop the workers (a running computation is not waited for); deferred logging
+        calls are waited for."""
+        self._logging.shutdown(wait=True)
+        self._closed.set()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._relay.join(timeout=1.0)
+        self._progress.close()
+
+
+def _plain(mapping: Mapping[str, Any]) -> dict[str, Any]:
+    """Read-only mappings (``Upstream``'s) as plain dicts: only those can be pickled."""
+    return {k: dict(v) if isinstance(v, Mapping) else v for k, v in mapping.items()}
+
+
+def concurrent_stages(
+    names: Sequence[str], upstream: Mapping[str, Sequence[str]]
+) -> tuple[set[str], int]:
+    """Which of the stages ``names`` (to compute, in run order) can run beside another,
+    and how many at most run at once.
+
+    Two stages can run side by side when neither is upstream of the other (directly or
+    through other stages). Returns those stages and the size of the largest set of
+    mutually independent stages (a greedy bound, exact for the pipeline's graphs).
+    """
+    ancestors: dict[str, set[str]] = {}
+    for n in names:
+        anc: set[str] = set()
+        for u in upstream.get(n, ()):
+            anc |= {u} | ancestors.get(u, set())
+        ancestors[n] = anc
+
+    def related(a: str, b: str) -> bool:
+        return a in ancestors[b] or b in ancestors[a]
+
+    side = {a for a in names for b in names if a != b and not related(a, b)}
+    width = 0
+    for start in names:
+        group = [start]
+        for n in names:
+            if n not in group and all(not related(n, g) for g in group):
+                group.append(n)
+        width = max(width, len(group))
+    return side, width
+
+
+@contextlib.contextmanager
+def stage_pool(workers: int) -> Iterator[StagePool]:
+    """Open a :class:`StagePool` as the current one (:func:`current_pool`) for a while."""
+    global _CURRENT
+    pool = StagePool(workers)
+    with _CURRENT_LOCK:
+        _CURRENT = pool
+    try:
+        yield pool
+    finally:
+        with _CURRENT_LOCK:
+            _CURRENT = None
+        pool.close()
+
+
+def bar_position() -> int | None:
+    """A terminal line for a stage's progress bar while stages run side by side (claimed
+    from the current pool; :func:`release_bar_position` frees it), else ``None``."""
+    pool = _CURRENT
+    return None if pool is None else pool.claim_bar()
+
+
+def release_bar_position(slot: int | None) -> None:
+    """Free a line of :func:`bar_position`."""
+    pool = _CURRENT
+    if pool is not None and slot is not None:
+        pool.release_bar(slot)
+
+
+def current_pool() -> StagePool | None:
+    """The pool of the pipeline flow running in this process, if it opened one."""
+    return _CURRENT
