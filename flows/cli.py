@@ -113,20 +113,28 @@ def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | Non
     from flows.preflight import preflight, print_plan
     from flows.registry import load_stages, plan
     from flows.store_run import all_from_store, run_from_store
+    from tasks.tracking import Tracker
 
     t0 = time.perf_counter()
-    path, cfg = preflight(args.config, args.overrides)
+    path, cfg = preflight(args.config, args.overrides, track=False)
     stages = load_stages(names)
     actions = plan(list(names), **flags)
     rows = print_plan(stages, cfg, actions)
     if all_from_store(rows) and not os.environ.get("PREFECT_API_URL", "").strip():
         print("  (no temporary Prefect server: nothing runs; the record goes to MLflow)")
+        Tracker().check()
         result = run_from_store(str(path), list(args.overrides), stages, actions)
     else:
-        from flows.pipeline import pipeline
         from tasks.prefect_server import prefect_api
 
-        with prefect_api():
+        def while_prefect_starts() -> None:  # seconds the server's boot would cost anyway
+            Tracker().check()  # an unusable tracking store stops the run here
+            _prestart_stage_pool(stages, rows)
+            import flows.pipeline  # noqa: F401
+
+        with prefect_api(while_starting=while_prefect_starts):
+            from flows.pipeline import pipeline
+
             result = pipeline(
                 config_path=str(path),
                 overrides=list(args.overrides),
@@ -137,6 +145,17 @@ def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | Non
     _print_stage_rows(result["stages"])
     _print_where(result, t0)
     return 0
+
+
+def _prestart_stage_pool(stages: Sequence[Any], rows: Sequence[Any]) -> None:
+    """Start the stage processes while Prefect's server starts, if stages will run side by
+    side (the flow takes them; :func:`tasks._pool.prestart`)."""
+    from tasks._pool import prestart, side_by_side
+
+    computing = [r.name for r in rows if r.outcome in ("compute", "recompute")]
+    _, workers = side_by_side(computing, {s.spec.name: s.spec.upstream for s in stages})
+    if workers > 1:
+        prestart(workers)
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -29,10 +29,9 @@ from flows.registry import (
 )
 from flows.store_run import start_parent, write_report
 from ilcirl_core.config import ExperimentConfig, load_config
-from tasks._pool import concurrent_stages, stage_pool
+from tasks._pool import side_by_side, stage_pool
 from tasks._prefect import source_of
 from tasks._stage import default_store
-from tasks._work import pipeline_workers
 from tasks.prefect_artifacts import publish_report_link
 from tasks.store import ArtifactStore, Manifest
 from tasks.tracking import Tracker
@@ -83,7 +82,7 @@ def _side_by_side(
     store: ArtifactStore,
 ) -> tuple[set[str], int]:
     """The stages to compute that can run beside another, and the processes to use
-    (``ILCIRL_WORKERS``, at most as many as can run at once; 1: one after the other)."""
+    (:func:`tasks._pool.side_by_side`)."""
     computing = [
         st.spec.name
         for st in stages
@@ -93,8 +92,7 @@ def _side_by_side(
             and store.lookup(st.spec.name, keys[st.spec.name]).status != "hit"
         )
     ]
-    side, width = concurrent_stages(computing, {st.spec.name: st.spec.upstream for st in stages})
-    return side, min(pipeline_workers(), width) if side else 1
+    return side_by_side(computing, {st.spec.name: st.spec.upstream for st in stages})
 
 
 def _run_side_by_side(

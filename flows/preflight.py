@@ -1,10 +1,12 @@
-"""Everything checked before a run starts a server or computes anything, and the plan.
+"""Everything checked before a run computes anything, and the plan.
 
-A bad config value, an unwritable folder, an unreachable or damaged tracking store, or a
-``PREFECT_API_URL`` that does not answer each end the command with one line naming the
-cause, in seconds, before Prefect starts. Then the plan says which stages will be taken
-from the store and which will compute, with an estimate of their time from each stage's
-cost model, so that a three-hour run is announced as one.
+A bad config value, an unwritable folder, or a ``PREFECT_API_URL`` that does not answer
+each end the command with one line naming the cause, in seconds, before any server
+starts. Then the plan says which stages will be taken from the store and which will
+compute, with an estimate of their time from each stage's cost model, so that a
+three-hour run is announced as one. The tracking store is checked last (``ilcirl run``
+does it while the temporary Prefect server boots, and stops the server if it fails): an
+unreachable or damaged one ends the command with one line too, before any compute.
 """
 
 from __future__ import annotations

@@ -2,21 +2,45 @@
 
 The stages' work is Python- and torch-bound, so threads do not help; each piece runs in a
 fresh (``spawn``) process with one torch thread and is seeded on its own, so the results
-are bit-identical to running the pieces one after the other in this process.
+are bit-identical to running the pieces one after the other in this process. Worker
+processes also get one BLAS thread (:func:`one_blas_thread`): two processes each running
+OpenBLAS on two threads over two cores spend a quarter of their time waiting on each
+other (measured: 13-15 s instead of 11 s for the same online run, identical results).
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import TypeVar
 
 T = TypeVar("T")
 R = TypeVar("R")
+
+
+#: the thread counts of the BLAS and OpenMP runtimes, as worker processes get them
+ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """Processes started in this block run BLAS on one thread (their environment says so
+    when numpy loads); this process's environment is restored afterwards."""
+    saved = {k: os.environ.get(k) for k in ONE_BLAS_THREAD}
+    os.environ.update(ONE_BLAS_THREAD)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def die_with_parent(poll_s: float = 0.5) -> None:
@@ -67,7 +91,8 @@ def run_in_order(
         max_workers=min(workers, len(items)), mp_context=ctx, initializer=die_with_parent
     )
     with pool:
-        futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
+        with one_blas_thread():  # the processes start at the first submissions
+            futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
         for fut in as_completed(futures):
             results[futures[fut]] = fut.result()
             if on_done is not None:

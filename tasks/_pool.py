@@ -15,6 +15,7 @@ when it is computed in the flow's process (tested), wall-clock times aside.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import itertools
 import multiprocessing
@@ -26,7 +27,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
-from ilcirl_core.parallel import die_with_parent
+from ilcirl_core.parallel import die_with_parent, one_blas_thread
 
 if TYPE_CHECKING:
     from ilcirl_core.config import ExperimentConfig
@@ -115,8 +116,9 @@ class StagePool:
         self._bars: set[int] = set()
         self._relay = threading.Thread(target=self._relay_progress, daemon=True)
         self._relay.start()
-        for _ in range(self.workers):  # every worker starts importing now
-            self._pool.submit(_warm)
+        with one_blas_thread():  # the workers start here, and import at once
+            for _ in range(self.workers):
+                self._pool.submit(_warm)
         # MLflow logging of finished stages, one at a time (one SQLite writer), off the
         # critical path: the next stage starts as soon as the artifact is stored
         self._logging = ThreadPoolExecutor(max_workers=1, thread_name_prefix="stage-logging")
@@ -244,11 +246,53 @@ def concurrent_stages(
     return side, width
 
 
+#: a pool started ahead of the flow (:func:`prestart`), taken by the next :func:`stage_pool`
+_READY: StagePool | None = None
+
+
+def prestart(workers: int) -> None:
+    """Start the stage processes now, for the flow this process is about to run.
+
+    ``ilcirl run`` calls it before it starts the temporary Prefect server, so that the
+    workers import torch and the stage code while the server boots. The next
+    :func:`stage_pool` with as many workers takes this pool; one left unused is closed when
+    the process ends.
+    """
+    global _READY
+    with _CURRENT_LOCK:
+        if _READY is None:
+            _READY = StagePool(workers)
+            atexit.register(_close_unused)
+
+
+def _close_unused() -> None:
+    global _READY
+    with _CURRENT_LOCK:
+        pool, _READY = _READY, None
+    if pool is not None:
+        pool.close()
+
+
+def side_by_side(
+    computing: Sequence[str], upstream: Mapping[str, Sequence[str]]
+) -> tuple[set[str], int]:
+    """The stages of ``computing`` that can run beside another, and the processes to use
+    for them: ``ILCIRL_WORKERS``, at most as many as can run at once (1: one after the
+    other, no pool)."""
+    from tasks._work import pipeline_workers
+
+    side, width = concurrent_stages(computing, upstream)
+    return side, min(pipeline_workers(), width) if side else 1
+
+
 @contextlib.contextmanager
 def stage_pool(workers: int) -> Iterator[StagePool]:
-    """Open a :class:`StagePool` as the current one (:func:`current_pool`) for a while."""
-    global _CURRENT
-    pool = StagePool(workers)
+    """Open a :class:`StagePool` as the current one (:func:`current_pool`) for a while
+    (the pool of :func:`prestart`, if it has ``workers`` processes)."""
+    global _CURRENT, _READY
+    with _CURRENT_LOCK:
+        pool, _READY = (_READY, None) if _READY and _READY.workers == workers else (None, _READY)
+    pool = pool or StagePool(workers)
     with _CURRENT_LOCK:
         _CURRENT = pool
     try:

@@ -22,7 +22,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from tasks import _locks
@@ -65,13 +65,17 @@ def _free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def start_temporary_server(timeout_s: float | None = None) -> tuple[Supervised, str]:
+def start_temporary_server(
+    timeout_s: float | None = None, while_starting: Callable[[], None] | None = None
+) -> tuple[Supervised, str]:
     """Start a local Prefect server that dies with this process; return it and its API URL.
 
     It is Prefect's own temporary server (the ``create_app`` factory under uvicorn, on
     ``PREFECT_HOME``'s SQLite database, UI off), run in a supervised process group of its
     own instead of as a plain child, so that not even ``kill -9`` of this process leaves
-    it listening.
+    it listening. ``while_starting()`` is called once the server process is launched,
+    while it boots (seconds this process would otherwise wait); if it raises, the server
+    is stopped and the error raised.
 
     Raises
     ------
@@ -103,6 +107,13 @@ def start_temporary_server(timeout_s: float | None = None) -> tuple[Supervised, 
         cmd += ["--port", str(port), "--log-level", "error", "--lifespan", "on"]
         server = Supervised(cmd, env=env)
         log.info("starting a temporary Prefect server on %s (it stops with this run)", url)
+        if while_starting is not None:
+            try:
+                while_starting()
+            except BaseException:
+                server.stop()
+                raise
+            while_starting = None
         end = time.monotonic() + limit
         while time.monotonic() < end and server.running():
             with contextlib.suppress(PrefectApiError):
@@ -134,13 +145,17 @@ def drain_prefect_services(timeout_s: float = 10.0) -> None:
 
 
 @contextlib.contextmanager
-def prefect_api(timeout_s: float | None = None) -> Iterator[str]:
+def prefect_api(
+    timeout_s: float | None = None, while_starting: Callable[[], None] | None = None
+) -> Iterator[str]:
     """One Prefect API for this process and every worker process it starts.
 
     With ``PREFECT_API_URL`` set, that server is checked and used. Otherwise a temporary
     server is started (one process at a time: a fresh database is migrated on first start)
     and exported as ``PREFECT_API_URL``; it is stopped on leaving, after this process's
     queued logs and events were delivered, and it dies with this process in any case.
+    ``while_starting()`` (if given) is called before the API is used: while the temporary
+    server boots, or before a configured one is checked.
 
     Raises
     ------
@@ -152,6 +167,8 @@ def prefect_api(timeout_s: float | None = None) -> Iterator[str]:
 
     configured = os.environ.get("PREFECT_API_URL", "").strip()
     if configured:
+        if while_starting is not None:
+            while_starting()
         check_api(configured)
         try:
             reap_dead_flow_runs()
@@ -161,7 +178,7 @@ def prefect_api(timeout_s: float | None = None) -> Iterator[str]:
             drain_prefect_services()
         return
     with _locks.file_lock(get_settings().locks_dir / "prefect-server.lock", "Prefect start"):
-        server, url = start_temporary_server(timeout_s)
+        server, url = start_temporary_server(timeout_s, while_starting)
     os.environ["PREFECT_API_URL"] = url
     try:
         with temporary_settings({PREFECT_API_URL: url}):

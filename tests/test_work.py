@@ -57,3 +57,21 @@ def test_the_pipeline_runs_three_branches_side_by_side_after_ltv() -> None:
 def test_a_chain_of_stages_has_nothing_side_by_side() -> None:
     assert concurrent_stages(list(EXPLORATION), _graph(EXPLORATION)) == (set(), 1)
     assert concurrent_stages([], {}) == (set(), 0)
+
+
+def _blas_threads(_: int) -> str | None:
+    import os
+
+    return os.environ.get("OPENBLAS_NUM_THREADS")
+
+
+def test_worker_processes_run_blas_on_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two processes with two BLAS threads each on two cores wait on each other; the
+    workers get one, and this process's environment is left as it was."""
+    from ilcirl_core.parallel import run_in_order
+
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "4")
+    assert run_in_order(_blas_threads, [0, 1], workers=2) == ["1", "1"]
+    import os
+
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "4"
