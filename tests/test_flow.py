@@ -229,20 +229,19 @@ def _assert_same_but_timing(a: dict, b: dict) -> None:
 
 
 def _intervals(log: str) -> dict[str, tuple[float, float]]:
-    """``stage: (start, end)`` of the stages a run computed in its stage processes."""
+    """``stage: (start, end)`` of the stages a run computed in its stage processes (a log
+    line may follow a progress bar's text on the same terminal line)."""
     import datetime as dt
     import re
 
-    def when(line: str) -> float:
-        stamp = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3})", line)
-        assert stamp, line
-        return dt.datetime.strptime(stamp[1], "%Y-%m-%d %H:%M:%S,%f").timestamp()
-
+    line = re.compile(
+        r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) INFO \S+: (\w+) \[[0-9a-f]{12}\]: "
+        r"(computing in a stage process|computed in)"
+    )
     start, end = {}, {}
-    for line in log.splitlines():
-        m = re.search(r" (\w+) \[[0-9a-f]{12}\]: (computing in a stage process|computed in)", line)
-        if m:
-            (start if m[2].startswith("computing") else end)[m[1]] = when(line)
+    for m in line.finditer(log):
+        when = dt.datetime.strptime(m[1], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+        (start if m[3].startswith("computing") else end)[m[2]] = when
     return {s: (start[s], end[s]) for s in start if s in end}
 
 
