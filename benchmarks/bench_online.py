@@ -23,7 +23,7 @@ from ilcirl_core import stages
 from ilcirl_core.config import ExperimentConfig, load_config
 from ilcirl_core.rl import spaces
 from ilcirl_core.rl.ppo import make_ppo
-from ilcirl_core.rl.threads import torch_threads
+from ilcirl_core.rl.threads import torch_threads, unchecked_distributions
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -54,7 +54,8 @@ def floor_per_step(cfg: ExperimentConfig, episodes: int) -> float:
     agent = make_ppo(cfg, TrivialEnv(cfg.time.steps), seed=0, log_std_init=-3.0)
     steps = episodes * cfg.time.steps
     t0 = time.perf_counter()
-    agent.learn(total_timesteps=steps)
+    with unchecked_distributions():  # as the stages train (ilcirl_core.rl.threads)
+        agent.learn(total_timesteps=steps)
     return (time.perf_counter() - t0) / steps
 
 

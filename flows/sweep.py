@@ -63,14 +63,29 @@ def make_task_runner(address: str | None, workers: int) -> DaskTaskRunner:
 
     if address:
         return DaskTaskRunner(address=address)
-    return DaskTaskRunner(
-        cluster_kwargs={
-            "n_workers": int(workers),
-            "threads_per_worker": 1,
-            "processes": True,
-            "dashboard_address": None,
-        }
-    )
+    return DaskTaskRunner(cluster_kwargs=_local_cluster_kwargs(workers))
+
+
+def _local_cluster_kwargs(workers: int) -> dict[str, Any]:
+    return {
+        "n_workers": int(workers),
+        "threads_per_worker": 1,
+        "processes": True,
+        "dashboard_address": None,
+    }
+
+
+def start_local_cluster(workers: int) -> Any:
+    """A local Dask cluster of ``workers`` single-thread processes, each of which has
+    imported the stage code (torch, SB3, CasADi) before the first task arrives."""
+    from distributed import Client, LocalCluster
+
+    from tasks._pool import warm_imports
+
+    cluster = LocalCluster(**_local_cluster_kwargs(workers))
+    with Client(cluster) as client:
+        client.run(warm_imports)
+    return cluster
 
 
 def check_remote(address: str, track: bool = True) -> None:
@@ -97,7 +112,9 @@ def run_sweep(
     workers: int = 2,
     track: bool = True,
 ) -> dict[str, Any]:
-    """Validate the grid, then run :func:`sweep_flow` on a Dask task runner.
+    """Validate the grid, then run :func:`sweep_flow` on a Dask task runner: the existing
+    scheduler at ``address``, or a local cluster of ``workers`` processes started (and
+    warmed up) while the temporary Prefect server boots.
 
     Returns the flow's result: the output folder, the sweep key, the MLflow run id and the
     wall time.
@@ -107,15 +124,26 @@ def run_sweep(
         check_remote(address, track)
     if track:  # an unreachable tracking server fails here, before any compute
         Tracker().check()
-    runner = make_task_runner(address, workers)
-    with prefect_api():
-        return sweep_flow.with_options(task_runner=runner)(
-            config_path=str(config_path),
-            scenarios=list(scenarios),
-            seeds=[int(s) for s in seeds],
-            overrides=list(overrides),
-            track=track,
-        )
+    local: list[Any] = []
+
+    def while_prefect_starts() -> None:  # the cluster starts while the server boots
+        if not address:
+            local.append(start_local_cluster(workers))
+
+    try:
+        with prefect_api(while_starting=while_prefect_starts):
+            scheduler = address or local[0].scheduler_address
+            runner = make_task_runner(scheduler, workers)
+            return sweep_flow.with_options(task_runner=runner)(
+                config_path=str(config_path),
+                scenarios=list(scenarios),
+                seeds=[int(s) for s in seeds],
+                overrides=list(overrides),
+                track=track,
+            )
+    finally:
+        for cluster in local:
+            cluster.close()
 
 
 def _submit(

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import heapq
 import itertools
 import multiprocessing
 import os
@@ -32,6 +33,10 @@ from ilcirl_core.parallel import die_with_parent, one_blas_thread
 if TYPE_CHECKING:
     from ilcirl_core.config import ExperimentConfig
     from ilcirl_core.stages import StageOutput
+
+#: how long the pool waits after a stage asks for a worker, so that stages asking at the
+#: same moment (their upstream finished) are started in the order of their priorities
+_SETTLE_S = 0.1
 
 #: the progress queue of a worker process (set by :func:`_start_worker`)
 _WORKER_QUEUE: Any = None
@@ -49,7 +54,7 @@ def _start_worker(progress: Any) -> None:
     die_with_parent()
 
 
-def _warm() -> int:
+def warm_imports() -> int:
     """Import what the stages import (torch, SB3, CasADi, matplotlib) ahead of their turn,
     and what torch imports on its first optimizer (another second)."""
     import matplotlib
@@ -110,6 +115,12 @@ class StagePool:
             initargs=(self._progress,),
         )
         self._jobs: dict[int, queue.SimpleQueue[tuple[int, int]]] = {}
+        #: stage -> priority; among stages waiting for a worker, the highest goes first
+        self.priorities: dict[str, float] = {}
+        self._free = self.workers
+        self._waiting: list[tuple[float, int]] = []
+        self._turn = threading.Condition()
+        self._arrived = 0.0
         self._ids = itertools.count()
         self._lock = threading.Lock()
         self._closed = threading.Event()
@@ -118,7 +129,7 @@ class StagePool:
         self._relay.start()
         with one_blas_thread():  # the workers start here, and import at once
             for _ in range(self.workers):
-                self._pool.submit(_warm)
+                self._pool.submit(warm_imports)
         # MLflow logging of finished stages, one at a time (one SQLite writer), off the
         # critical path: the next stage starts as soon as the artifact is stored
         self._logging = ThreadPoolExecutor(max_workers=1, thread_name_prefix="stage-logging")
@@ -155,6 +166,44 @@ class StagePool:
         inbox: queue.SimpleQueue[tuple[int, int]] = queue.SimpleQueue()
         with self._lock:
             self._jobs[job] = inbox
+        with self._worker(self.priorities.get(name, 0.0), job):
+            return self._run(job, inbox, name, cfg, tables, blobs, progress)
+
+    @contextlib.contextmanager
+    def _worker(self, priority: float, job: int) -> Iterator[None]:
+        """Wait for a free worker; when several stages wait, the highest priority (the
+        longest work still ahead of it, :func:`critical_paths`) gets it first."""
+        entry = (-priority, job)
+        with self._turn:
+            heapq.heappush(self._waiting, entry)
+            self._arrived = time.monotonic()
+
+            def my_turn() -> bool:  # stages that become ready together are sorted first
+                settled = time.monotonic() - self._arrived >= _SETTLE_S
+                return settled and self._free > 0 and self._waiting[0] == entry
+
+            while not my_turn():
+                self._turn.wait(timeout=_SETTLE_S / 2)
+            heapq.heappop(self._waiting)
+            self._free -= 1
+            self._turn.notify_all()
+        try:
+            yield
+        finally:
+            with self._turn:
+                self._free += 1
+                self._turn.notify_all()
+
+    def _run(
+        self,
+        job: int,
+        inbox: queue.SimpleQueue[tuple[int, int]],
+        name: str,
+        cfg: ExperimentConfig,
+        tables: Mapping[str, Any],
+        blobs: Mapping[str, Any],
+        progress: Callable[[int, int], None],
+    ) -> tuple[StageOutput, dict[str, bytes], float]:
         try:
             fut: Future[Any] = self._pool.submit(
                 _compute_in_worker, job, name, cfg, _plain(tables), _plain(blobs)
@@ -271,6 +320,18 @@ def _close_unused() -> None:
         pool, _READY = _READY, None
     if pool is not None:
         pool.close()
+
+
+def critical_paths(
+    names: Sequence[str], upstream: Mapping[str, Sequence[str]], seconds: Mapping[str, float]
+) -> dict[str, float]:
+    """For each stage of ``names`` (in run order), its estimated seconds plus the longest
+    chain of stages after it: how long the run lasts at least once it starts."""
+    after: dict[str, float] = {}
+    for n in reversed(names):
+        later = [after[m] for m in names if n in upstream.get(m, ()) and m in after]
+        after[n] = float(seconds.get(n, 0.0)) + max(later, default=0.0)
+    return after
 
 
 def side_by_side(

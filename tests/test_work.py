@@ -75,3 +75,22 @@ def test_worker_processes_run_blas_on_one_thread(monkeypatch: pytest.MonkeyPatch
     import os
 
     assert os.environ["OPENBLAS_NUM_THREADS"] == "4"
+
+
+def test_the_longest_chain_goes_first() -> None:
+    """pretrain -> online -> compare is the pipeline's critical path: the pool gives
+    pretrain a worker before baseline and ilc_study when they wait together."""
+    from tasks._pool import critical_paths
+
+    graph = _graph(PIPELINE)
+    seconds = {"ilc_study": 2, "pretrain": 40, "online": 50, "baseline": 55, "compare": 1}
+    side = ["ilc_study", "pretrain", "online", "baseline", "compare"]
+    paths = critical_paths(side, graph, seconds)
+    assert paths == {
+        "compare": 1,
+        "baseline": 56,
+        "online": 51,
+        "pretrain": 91,
+        "ilc_study": 2,
+    }
+    assert sorted(paths, key=paths.get, reverse=True)[:2] == ["pretrain", "baseline"]
