@@ -72,10 +72,13 @@ def log(msg: str) -> None:
 
 
 def env_for(data: Path, **extra: str) -> dict[str, str]:
+    """A run's environment on ``data``: one stage after the other unless ``extra`` says
+    otherwise (the kill points and the refresh race follow the pipeline's order; the
+    stages side by side have a kill point of their own)."""
     env = {
         k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_", "MLFLOW_"))
     }
-    return {**env, "ILCIRL_DATA_DIR": str(data), **extra}
+    return {**env, "ILCIRL_DATA_DIR": str(data), "ILCIRL_WORKERS": "1", **extra}
 
 
 def ilcirl(
@@ -321,11 +324,15 @@ KILL_POINTS = [
 ]
 
 
-def kill_at(data: Path, pattern: str, timeout_s: float = 600) -> str:
+#: the environment of the side-by-side kill point: two stage processes
+SIDE_BY_SIDE = {"ILCIRL_WORKERS": "2"}
+
+
+def kill_at(data: Path, pattern: str, timeout_s: float = 600, **extra: str) -> str:
     """Start a run, kill -9 its main process when ``pattern`` appears; return the outcome."""
     proc = subprocess.Popen(
         [str(ILCIRL), *run_args()],
-        env=env_for(data),
+        env=env_for(data, **extra),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -380,19 +387,26 @@ st.write("victim", "e" * 64, out, version=1, config={{}}, upstream={{}})
 def kill_matrix(data: Path, reference: dict, rows: list[Row]) -> None:
     """kill -9 of the main process at each point of a run, on one fresh data folder.
 
-    Each killed run gets one stage further than the one before (the stages it completed
-    are stored), so the points follow the pipeline from the server start to the report.
+    The runs compute one stage after the other, and each killed run gets one stage further
+    than the one before (the stages it completed are stored), so the points follow the
+    pipeline from the server start to the report; the run after the ``ltv`` point computes
+    with two stage processes and is killed while they compute (its workers must go with
+    it, and the next run finds the stages they did not store missing).
     After each kill no process of the run may be left; at the end one more run must
     complete with every stage verified and equal to the reference, and no run may still
     be RUNNING in MLflow or Prefect.
     """
     kill_rows = []
-    for what, pattern in KILL_POINTS:
+    points = [(w, p, {}) for w, p in KILL_POINTS]
+    after_ltv = next(i for i, (w, _, _) in enumerate(points) if w == "ltv computing") + 1
+    side = ("stages computing side by side", r"computing in a stage process", SIDE_BY_SIDE)
+    points.insert(after_ltv, side)
+    for what, pattern, extra in points:
         row = Row(f"kill -9 of the main process: {what}", tried=1)
         rows.append(row)
         kill_rows.append(row)
         log(f"kill -9 at: {what}")
-        outcome = kill_at(data, pattern)
+        outcome = kill_at(data, pattern, **extra)
         if outcome == "stuck":
             row.stuck = 1
             continue

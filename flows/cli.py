@@ -112,7 +112,7 @@ def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | Non
     """``run`` and ``explore``: check, print the plan, then run the pipeline flow."""
     from flows.preflight import preflight, print_plan
     from flows.registry import load_stages, plan
-    from flows.store_run import all_from_store, run_from_store
+    from flows.store_run import can_skip_prefect, run_from_store
     from tasks.tracking import Tracker
 
     t0 = time.perf_counter()
@@ -120,7 +120,7 @@ def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | Non
     stages = load_stages(names)
     actions = plan(list(names), **flags)
     rows = print_plan(stages, cfg, actions)
-    if all_from_store(rows) and not os.environ.get("PREFECT_API_URL", "").strip():
+    if can_skip_prefect(rows):
         print("  (no temporary Prefect server: nothing runs; the record goes to MLflow)")
         Tracker().check()
         result = run_from_store(str(path), list(args.overrides), stages, actions)

@@ -2,15 +2,18 @@
 
 When the plan finds every stage of a run in the store (verified) and no Prefect server is
 configured (``PREFECT_API_URL`` unset), ``ilcirl run`` does not start the temporary Prefect
-server: the flow run it would record is thrown away with that server when the run ends,
-and starting it is most of a warm run's time. The MLflow record is the one a flow run
+server: that server stops when the run ends, so nobody browses the flow run it would
+record, and starting it is most of a warm run's time. The MLflow record is the one a flow run
 leaves: one parent run, one child run per stage (linked to the run that computed its
-artifact), the run report. With ``PREFECT_API_URL`` set, the flow runs as always.
+artifact), the run report. With ``PREFECT_API_URL`` set, or flow runs of a killed process
+waiting to be marked crashed, the flow runs as always.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import sqlite3
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -66,6 +69,38 @@ def write_report(
 def all_from_store(plan_rows: Sequence[Any]) -> bool:
     """Whether a plan (:func:`flows.registry.preview` rows) computes nothing."""
     return all(r.outcome in ("store", "skip") for r in plan_rows)
+
+
+def flow_runs_marked_running(prefect_home: Path) -> bool:
+    """Whether the temporary server's database holds flow runs marked running or pending.
+
+    Those may belong to a killed process, and only a run that starts the server marks them
+    crashed (:func:`tasks.prefect_server.reap_dead_flow_runs`): a warm run then goes
+    through Prefect. Read-only; an unreadable database counts as yes.
+    """
+    db = prefect_home / "prefect.db"
+    if not db.is_file():
+        return False
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as conn:
+            (n,) = conn.execute(
+                "SELECT count(*) FROM flow_run WHERE state_type IN ('RUNNING', 'PENDING')"
+            ).fetchone()
+    except sqlite3.Error:
+        return True
+    return bool(n)
+
+
+def can_skip_prefect(plan_rows: Sequence[Any]) -> bool:
+    """A run needs no Prefect when it computes nothing, no Prefect server is configured,
+    and no flow run of the temporary server's database waits to be marked crashed."""
+    from tasks.settings import get_settings
+
+    return (
+        all_from_store(plan_rows)
+        and not os.environ.get("PREFECT_API_URL", "").strip()
+        and not flow_runs_marked_running(get_settings().prefect_home)
+    )
 
 
 def run_from_store(

@@ -43,7 +43,7 @@ def one_blas_thread() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def die_with_parent(poll_s: float = 0.5) -> None:
+def die_with_parent(poll_s: float = 0.1) -> None:
     """In a worker process: exit as soon as the process that started it is gone.
 
     A worker whose parent was killed (``kill -9``, OOM) would otherwise compute on for

@@ -249,12 +249,21 @@ class StagePool:
         with self._lock:
             self._bars.discard(slot)
 
-    def close(self) -> None:
-        """Stop the workers (a running computation is not waited for); deferred logging
-        calls are waited for."""
-        self._logging.shutdown(wait=True)
+    def close(self, abort: bool = False) -> None:
+        """Stop the workers once their computations ended and the deferred logging calls
+        are done; with ``abort`` (the run is failing or interrupted), stop them at once:
+        a stage still computing is killed, its result would be thrown away anyway."""
         self._closed.set()
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        if abort:
+            procs = list(getattr(self._pool, "_processes", {}).values())
+            for proc in procs:
+                with contextlib.suppress(Exception):
+                    proc.kill()
+            for proc in procs:  # reaped here, not left as zombies for whoever inherits them
+                with contextlib.suppress(Exception):
+                    proc.join(timeout=1.0)
+        self._pool.shutdown(wait=not abort, cancel_futures=True)
+        self._logging.shutdown(wait=True)
         self._relay.join(timeout=1.0)
         self._progress.close()
 
@@ -358,10 +367,14 @@ def stage_pool(workers: int) -> Iterator[StagePool]:
         _CURRENT = pool
     try:
         yield pool
-    finally:
+    except BaseException:
         with _CURRENT_LOCK:
             _CURRENT = None
-        pool.close()
+        pool.close(abort=True)
+        raise
+    with _CURRENT_LOCK:
+        _CURRENT = None
+    pool.close()
 
 
 def bar_position() -> int | None:

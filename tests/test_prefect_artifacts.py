@@ -212,6 +212,15 @@ def _start_serve(tmp_path: Path, url: str, cron: str) -> Any:
     )
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+        state = Path(f"/proc/{pid}/stat").read_text().split()[2]
+    except OSError:
+        return "(gone)"
+    return f"[{state}] " + raw.replace(b"\0", b" ").decode(errors="replace")[:200]
+
+
 def _descendants(pid: int) -> list[int]:
     from tasks._supervise import child_pids
 
@@ -260,8 +269,10 @@ def test_serve_stops_promptly_on_a_signal(
         assert code == 0
         assert took < 8.0, log.read_text()[-3000:]
         time.sleep(0.5)
-        left = [k for k in kids if Path(f"/proc/{k}").exists()]
-        assert left == [], left
+        left = {k: _cmdline(k) for k in kids if Path(f"/proc/{k}").exists()}
+        # an ended process not yet reaped by whoever inherited it ("[Z]") runs no more
+        left = {k: cmd for k, cmd in left.items() if not cmd.startswith("[Z]")}
+        assert left == {}, left
         if with_run:  # by its own engine, or by the runner once the process was killed
             text = log.read_text()
             assert "Finished in state Crashed" in text or "as crashed" in text
