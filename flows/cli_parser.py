@@ -43,8 +43,10 @@ def _add_run_commands(sub: Any) -> None:
         description="Run the pipeline through Prefect; each stage's artifact is stored under "
         "the hash of the config fields it reads, its code version and its upstream keys, and "
         "logged to MLflow. The plan (stages from the store, stages to compute, estimated "
-        "time) is printed first. Without PREFECT_API_URL a temporary local Prefect server "
-        "is used.",
+        "time) is printed first. Stages that do not depend on each other compute side by "
+        "side in ILCIRL_WORKERS processes (default: the cores). Without PREFECT_API_URL a "
+        "temporary local Prefect server is used, except when every stage is in the store: "
+        "such a run is recorded in MLflow only.",
     )
     _add_config_args(p)
     p.add_argument("--only", choices=PIPELINE, help="run only this stage (upstream must be stored)")
