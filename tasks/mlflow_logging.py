@@ -206,4 +206,19 @@ def log_datasets(
             ]
             inputs.append(DatasetInput(ds._to_mlflow_entity(), tags=tags))
     if inputs:
+        _log_inputs(client, run_id, inputs)
+
+
+def _log_inputs(client: Any, run_id: str, inputs: list[Any]) -> None:
+    """``client.log_inputs``, once more if another process inserted the same dataset
+    between MLflow's check and its insert (two runs logging one artifact's tables at the
+    same moment): the second time MLflow finds the dataset and only links it."""
+    from mlflow.exceptions import MlflowException
+
+    try:
+        client.log_inputs(run_id, datasets=inputs)
+    except MlflowException as err:
+        if "UNIQUE constraint failed" not in str(err):
+            raise
+        time.sleep(0.2)
         client.log_inputs(run_id, datasets=inputs)
