@@ -19,6 +19,7 @@ import os
 import signal
 import socket
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -238,16 +239,35 @@ def serve(*deployments: Any, grace_s: float = 3.0) -> int:
         killed = stop_children(0 if reached else signal.SIGTERM, grace_s)
         if killed:
             log.warning("killed flow-run process(es) %s after %.0f s", killed, grace_s)
-        if not runner.started or runner._loop is None:
-            raise KeyboardInterrupt
+        # not raised from here: a KeyboardInterrupt raised in a signal handler lands in
+        # whatever runs at that moment (once, a weakref callback, which swallowed it and
+        # the runner served on); the loop below stops the runner instead
+        stop.set()
+
+    def stop_runner() -> None:
         runner.stopping = True  # what Runner.handle_sigterm does, with no run left to cancel
         runner.execute_in_background(runner.astop)
 
+    async def serve_until_stopped() -> None:
+        started = asyncio.ensure_future(runner.start())
+        while not started.done():
+            if stop.is_set():
+                if runner.started and runner._loop is not None:
+                    stop.clear()
+                    stop_runner()
+                elif not runner.started:  # a signal before the runner is up: cancel it
+                    started.cancel()
+                    break
+            await asyncio.sleep(0.05)
+        with contextlib.suppress(asyncio.CancelledError):
+            await started
+
+    stop = threading.Event()
     runner.handle_sigterm = on_signal  # type: ignore[method-assign]  # Runner.start installs it
     previous = signal.signal(signal.SIGINT, on_signal)  # before asyncio.run: it keeps ours
     log.info("serving; polling for scheduled runs (Ctrl-C stops)")
     try:
-        asyncio.run(runner.start())
+        asyncio.run(serve_until_stopped())
     except KeyboardInterrupt:
         pass
     finally:
