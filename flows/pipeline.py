@@ -27,7 +27,7 @@ from flows.registry import (
     resolve_config_path,
     stage_keys,
 )
-from flows.store_run import start_parent, write_report
+from flows.store_run import finish_pipeline, start_parent
 from ilcirl_core.config import ExperimentConfig, load_config
 from tasks._pool import critical_paths, side_by_side, stage_pool
 from tasks._prefect import source_of
@@ -218,17 +218,5 @@ def pipeline(  # long: its docstring; the flow is one sequence of stages
     except BaseException:
         tracker.finish(parent, "FAILED")
         raise
-    ran = [n for n, r in report.items() if r["source"] in ("computed", "recomputed")]
-    write_report(tracker, parent, logger, lambda page: publish_report_link(cfg.name, page))
-    tracker.finish(
-        parent,
-        "FINISHED",
-        tags={"stages_computed": ",".join(ran) or "none", "stages": ",".join(report)},
-    )
-    logger.info("pipeline done: computed %s", ran or "nothing (all from the store)")
-    return {
-        "parent_run_id": parent,
-        "experiment_id": tracker.experiment_id(),
-        "config_hash": cfg.config_hash(),
-        "stages": report,
-    }
+    publish = lambda page: publish_report_link(cfg.name, page)  # noqa: E731
+    return finish_pipeline(tracker, parent, cfg, report, logger, publish)

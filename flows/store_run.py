@@ -66,6 +66,32 @@ def write_report(
         logger.warning("run report not written: %s: %s", type(err).__name__, err)
 
 
+def finish_pipeline(
+    tracker: Tracker,
+    parent: str,
+    cfg: ExperimentConfig,
+    report: Mapping[str, Mapping[str, str]],
+    logger: logging.Logger | logging.LoggerAdapter[logging.Logger],
+    publish: Callable[[Path], None] | None = None,
+) -> dict[str, Any]:
+    """Write the run report, close the parent run and return the run's summary (parent
+    run, experiment, config hash, each stage's key, state and source)."""
+    ran = [n for n, r in report.items() if r["source"] in ("computed", "recomputed")]
+    write_report(tracker, parent, logger, publish)
+    tracker.finish(
+        parent,
+        "FINISHED",
+        tags={"stages_computed": ",".join(ran) or "none", "stages": ",".join(report)},
+    )
+    logger.info("pipeline done: computed %s", ran or "nothing (all from the store)")
+    return {
+        "parent_run_id": parent,
+        "experiment_id": tracker.experiment_id(),
+        "config_hash": cfg.config_hash(),
+        "stages": dict(report),
+    }
+
+
 def all_from_store(plan_rows: Sequence[Any]) -> bool:
     """Whether a plan (:func:`flows.registry.preview` rows) computes nothing."""
     return all(r.outcome in ("store", "skip") for r in plan_rows)
@@ -138,17 +164,4 @@ def run_from_store(
     except BaseException:
         tracker.finish(parent, "FAILED")
         raise
-    ran = [n for n, r in report.items() if r["source"] in ("computed", "recomputed")]
-    write_report(tracker, parent, log)
-    tracker.finish(
-        parent,
-        "FINISHED",
-        tags={"stages_computed": ",".join(ran) or "none", "stages": ",".join(report)},
-    )
-    log.info("pipeline done: computed %s", ran or "nothing (all from the store)")
-    return {
-        "parent_run_id": parent,
-        "experiment_id": tracker.experiment_id(),
-        "config_hash": cfg.config_hash(),
-        "stages": report,
-    }
+    return finish_pipeline(tracker, parent, cfg, report, log)

@@ -166,8 +166,23 @@ class StagePool:
         inbox: queue.SimpleQueue[tuple[int, int]] = queue.SimpleQueue()
         with self._lock:
             self._jobs[job] = inbox
-        with self._worker(self.priorities.get(name, 0.0), job):
-            return self._run(job, inbox, name, cfg, tables, blobs, progress)
+        try:
+            with self._worker(self.priorities.get(name, 0.0), job):
+                fut: Future[Any] = self._pool.submit(
+                    _compute_in_worker, job, name, cfg, _plain(tables), _plain(blobs)
+                )
+                while True:
+                    try:
+                        progress(*inbox.get(timeout=0.2))
+                    except queue.Empty:
+                        if fut.done():
+                            break
+                while not inbox.empty():
+                    progress(*inbox.get())
+                return fut.result()
+        finally:
+            with self._lock:
+                self._jobs.pop(job, None)
 
     @contextlib.contextmanager
     def _worker(self, priority: float, job: int) -> Iterator[None]:
@@ -193,33 +208,6 @@ class StagePool:
             with self._turn:
                 self._free += 1
                 self._turn.notify_all()
-
-    def _run(
-        self,
-        job: int,
-        inbox: queue.SimpleQueue[tuple[int, int]],
-        name: str,
-        cfg: ExperimentConfig,
-        tables: Mapping[str, Any],
-        blobs: Mapping[str, Any],
-        progress: Callable[[int, int], None],
-    ) -> tuple[StageOutput, dict[str, bytes], float]:
-        try:
-            fut: Future[Any] = self._pool.submit(
-                _compute_in_worker, job, name, cfg, _plain(tables), _plain(blobs)
-            )
-            while True:
-                try:
-                    progress(*inbox.get(timeout=0.2))
-                except queue.Empty:
-                    if fut.done():
-                        break
-            while not inbox.empty():
-                progress(*inbox.get())
-            return fut.result()
-        finally:
-            with self._lock:
-                self._jobs.pop(job, None)
 
     def defer(self, fn: Callable[[], object], what: str) -> None:
         """Run ``fn`` in the logging thread; :meth:`finish_logging` waits for it."""
