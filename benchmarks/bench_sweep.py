@@ -1,7 +1,12 @@
 """Does the sweep scale with Dask workers? The same small grid on 1 and 2 workers.
 
 Each run uses a fresh, empty artifact store (so every stage computes) and no MLflow.
-Run: ``.venv/bin/python benchmarks/bench_sweep.py [--seeds 0 1] [--scenarios paper stationary]``
+The default grid is the quick config with fewer episodes (``SMALL``: each stage takes
+about a second, so the fixed costs of a sweep weigh most); ``--grid quick`` runs the quick
+config as it is.
+
+Run: ``.venv/bin/python benchmarks/bench_sweep.py [--grid small|quick] [--seeds 0 1]
+[--scenarios paper stationary]``
 """
 
 from __future__ import annotations
@@ -13,9 +18,12 @@ import time
 from pathlib import Path
 
 SMALL = ("ilc.batches=6", "pretrain.episodes=4", "pretrain.bc_batches=4", "online.episodes=8")
+GRIDS: dict[str, tuple[str, ...]] = {"small": SMALL, "quick": ()}
 
 
-def timed_sweep(workers: int, seeds: list[int], scenarios: list[str]) -> float:
+def timed_sweep(
+    workers: int, seeds: list[int], scenarios: list[str], overrides: tuple[str, ...] = SMALL
+) -> float:
     """Wall time of one sweep with ``workers`` Dask workers on an empty store."""
     from flows.sweep import run_sweep
 
@@ -26,7 +34,7 @@ def timed_sweep(workers: int, seeds: list[int], scenarios: list[str]) -> float:
             str(Path(__file__).resolve().parents[1] / "configs" / "quick.yaml"),
             scenarios,
             seeds,
-            overrides=SMALL,
+            overrides=overrides,
             workers=workers,
             track=False,
         )
@@ -37,11 +45,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--scenarios", nargs="+", default=["paper", "stationary"])
+    ap.add_argument("--grid", choices=sorted(GRIDS), default="small")
     args = ap.parse_args()
-    t1 = timed_sweep(1, args.seeds, args.scenarios)
-    t2 = timed_sweep(2, args.seeds, args.scenarios)
+    t1 = timed_sweep(1, args.seeds, args.scenarios, GRIDS[args.grid])
+    t2 = timed_sweep(2, args.seeds, args.scenarios, GRIDS[args.grid])
     n = len(args.seeds) * len(args.scenarios)
-    print(f"grid: {len(args.scenarios)} scenarios x {len(args.seeds)} seeds = {n} branches")
+    print(f"grid {args.grid!r} {GRIDS[args.grid]}: {len(args.scenarios)} scenarios x ", end="")
+    print(f"{len(args.seeds)} seeds = {n} branches")
     print(f"1 worker : {t1:7.1f} s")
     print(f"2 workers: {t2:7.1f} s")
     print(f"speed-up : {t1 / t2:7.2f}x")

@@ -22,6 +22,7 @@ from flows.registry import (
     Action,
     PipelineError,
     Stage,
+    critical_path_seconds,
     load_stages,
     plan,
     resolve_config_path,
@@ -29,9 +30,9 @@ from flows.registry import (
 )
 from flows.store_run import finish_pipeline, start_parent
 from ilcirl_core.config import ExperimentConfig, load_config
-from tasks._pool import critical_paths, side_by_side, stage_pool
+from tasks._pool import side_by_side, stage_pool
 from tasks._prefect import source_of
-from tasks._stage import default_store, estimate_seconds
+from tasks._stage import default_store
 from tasks.prefect_artifacts import publish_report_link
 from tasks.store import ArtifactStore, Manifest
 from tasks.tracking import Tracker
@@ -93,16 +94,6 @@ def _side_by_side(
         )
     ]
     return side_by_side(computing, {st.spec.name: st.spec.upstream for st in stages})
-
-
-def _priorities(
-    stages: Sequence[Stage], cfg: ExperimentConfig, side: set[str], store: ArtifactStore
-) -> dict[str, float]:
-    """Each side-by-side stage's estimated critical path (its cost model's estimate plus the
-    longest chain after it): the pool starts the longest first when stages wait for it."""
-    names = [st.spec.name for st in stages if st.spec.name in side]
-    seconds = {st.spec.name: estimate_seconds(st.spec, cfg, store)[0] for st in stages}
-    return critical_paths(names, {st.spec.name: st.spec.upstream for st in stages}, seconds)
 
 
 def _run_side_by_side(
@@ -202,7 +193,7 @@ def pipeline(  # long: its docstring; the flow is one sequence of stages
         if workers > 1:
             logger.info("computing %s side by side in %d processes", sorted(side), workers)
             with stage_pool(workers) as pool:
-                pool.priorities = _priorities(stages, cfg, side, store)
+                pool.priorities = critical_path_seconds(stages, cfg, store, side)
                 try:
                     _run_side_by_side(stages, actions, keys, cfg, manifests, report, parent, side)
                 except BaseException:

@@ -12,7 +12,7 @@ that will compute.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -84,6 +84,22 @@ def stage_keys(stages: Sequence[Stage], cfg: ExperimentConfig) -> dict[str, str]
     for st in stages:
         keys[st.spec.name] = stage_key(st.spec, cfg, {u: keys[u] for u in st.spec.upstream})
     return keys
+
+
+def critical_path_seconds(
+    stages: Sequence[Stage],
+    cfg: ExperimentConfig,
+    store: ArtifactStore,
+    among: Collection[str] | None = None,
+) -> dict[str, float]:
+    """Each stage's estimated critical path: its cost model's estimate plus the longest chain
+    of stages after it (those of ``among``, default all). Whoever runs stages side by side
+    starts the longest first when several wait for a free process."""
+    from tasks._pool import critical_paths
+
+    names = [st.spec.name for st in stages if among is None or st.spec.name in among]
+    seconds = {st.spec.name: estimate_seconds(st.spec, cfg, store)[0] for st in stages}
+    return critical_paths(names, {st.spec.name: st.spec.upstream for st in stages}, seconds)
 
 
 def plan(

@@ -28,7 +28,7 @@ import pandas as pd
 from prefect import flow
 from prefect.logging import get_run_logger
 
-from flows.registry import Stage, load_stages
+from flows.registry import Stage, critical_path_seconds, load_stages
 from flows.sweep_grid import Branch, SweepError, branch_configs, scenarios_of, sweep_key
 from flows.sweep_summary import branch_rows, episode_figures, summarize, summary_markdown
 from tasks._prefect import source_of
@@ -76,16 +76,35 @@ def _local_cluster_kwargs(workers: int) -> dict[str, Any]:
 
 
 def start_local_cluster(workers: int) -> Any:
-    """A local Dask cluster of ``workers`` single-thread processes, each of which has
-    imported the stage code (torch, SB3, CasADi) before the first task arrives."""
+    """A local Dask cluster of ``workers`` single-thread processes, the first of which has
+    imported what the stage tasks import (:func:`flows.sweep_workers.warm_worker`); the
+    others do it later, in the background (:func:`warm_other_workers`)."""
     from distributed import Client, LocalCluster
 
-    from tasks._pool import warm_imports
+    from flows.sweep_workers import warm_worker
 
     cluster = LocalCluster(**_local_cluster_kwargs(workers))
     with Client(cluster) as client:
-        client.run(warm_imports)
+        first = next(iter(client.scheduler_info()["workers"]))
+        client.run(warm_worker, workers=[first])
     return cluster
+
+
+def warm_other_workers(cluster: Any) -> None:
+    """Have every worker of ``cluster`` run :func:`flows.sweep_workers.warm_worker` in a
+    background thread.
+
+    Called once the Prefect server is up: while it boots, the server and the first worker's
+    imports fill both cores; afterwards the shared stages keep one worker busy and the
+    others import on the core that would wait (a task arriving meanwhile waits for the
+    modules it needs, Python's import locks see to that).
+    """
+    from distributed import Client
+
+    from flows.sweep_workers import warm_in_background
+
+    with Client(cluster) as client:
+        client.run(warm_in_background, wait=False)
 
 
 def check_remote(address: str, track: bool = True) -> None:
@@ -130,8 +149,10 @@ def run_sweep(
         if not address:
             local.append(start_local_cluster(workers))
 
-    try:
-        with prefect_api(while_starting=while_prefect_starts):
+    with prefect_api(while_starting=while_prefect_starts):
+        try:
+            for cluster in local:
+                warm_other_workers(cluster)
             scheduler = address or local[0].scheduler_address
             runner = make_task_runner(scheduler, workers)
             return sweep_flow.with_options(task_runner=runner)(
@@ -141,9 +162,9 @@ def run_sweep(
                 overrides=list(overrides),
                 track=track,
             )
-    finally:
-        for cluster in local:
-            cluster.close()
+        finally:  # while the API is up: workers deliver their last logs and exit at once
+            for cluster in local:
+                cluster.close()
 
 
 def _submit(
@@ -153,7 +174,13 @@ def _submit(
 
     Each task carries ``services`` (the store URL and the tracking URI of this process), so
     a worker on another machine uses the same store, whatever its own environment says.
+    Each has its estimated critical path as Dask priority: of the tasks a worker could
+    start, it starts the one with the longest chain still ahead of it (every branch's
+    pretraining before any ILC study), so the sweep does not end on one long chain.
     """
+    import dask
+
+    store = default_store()
     shared: dict[str, Any] = {}
     for name in SHARED:
         st = stages[name]
@@ -165,8 +192,11 @@ def _submit(
     out = []
     for b in branches:
         futures: dict[str, Any] = dict(shared)
+        seconds = critical_path_seconds(list(stages.values()), b.cfg, store)
         for name, st in stages.items():
-            if name not in SHARED:
+            if name in SHARED:
+                continue
+            with dask.annotate(priority=round(1000 * seconds[name])):  # in milliseconds
                 futures[name] = st.task.submit(
                     cfg=b.cfg,
                     upstream={u: futures[u] for u in st.spec.upstream},
@@ -179,9 +209,11 @@ def _submit(
 def _drain_dask_workers() -> None:
     """Have every Dask worker deliver its queued Prefect logs before the API goes away."""
     try:
-        from distributed import default_client
+        from prefect.context import FlowRunContext
 
-        default_client().run(drain_prefect_services)
+        ctx = FlowRunContext.get()
+        assert ctx is not None, "not in a flow run"
+        ctx.task_runner.client.run(drain_prefect_services)  # the runner's own client
     except Exception as err:  # nothing to drain, or the cluster is already closing
         get_run_logger().debug("Dask workers not drained: %s", err)
 

@@ -98,6 +98,7 @@ def solve_rto(  # long: its docstring; one NLP built and solved
     initial_u: float | FloatArray | None = None,
     tol: float = 1e-8,
     max_iter: int = 500,
+    expand: bool = False,
 ) -> RTOResult:
     """Solve Eq. 56 by direct multiple shooting.
 
@@ -112,6 +113,11 @@ def solve_rto(  # long: its docstring; one NLP built and solved
         ``u_guess`` if omitted.
     tol, max_iter
         IPOPT tolerance and iteration limit.
+    expand
+        Expand the NLP's MX graph (the RK4 shooting steps) into scalar SX expressions
+        before solving. The same iterates either way (to ~1e-13 on the reactor); on
+        the reactor's 40 steps the expansion and its derivatives cost ~2.4 s, the
+        MX graph solves in ~0.15 s, so it is off by default.
 
     Returns
     -------
@@ -136,7 +142,7 @@ def solve_rto(  # long: its docstring; one NLP built and solved
     opti.set_initial(X, sim.rollout(U0).T)
     opti.solver(
         "ipopt",
-        {"print_time": False, "expand": True},
+        {"print_time": False, "expand": expand},
         # bound_relax_factor 0: IPOPT otherwise relaxes every bound by 1e-8 (relative), and an
         # active path constraint of the nominal would then count as violated
         {

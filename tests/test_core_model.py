@@ -252,6 +252,21 @@ def test_rto_beats_every_feasible_constant_flow(paper_rto):
     assert feasible >= 5
 
 
+@pytest.mark.parametrize("name", ["paper", "photo_quick"])
+def test_rto_on_the_mx_graph_finds_the_expanded_graphs_optimum(name):
+    """The RTO solves on CasADi's MX graph; expanding it to SX (the older, slower form)
+    must give the same optimum, iterate for iterate."""
+    cfg = config(name)
+    plant = stages.model_plant(cfg)
+    sim = stages.make_simulator(cfg, plant)
+    mx = solve_rto(plant, sim, tol=cfg.rto.tol, max_iter=cfg.rto.max_iter)
+    sx = solve_rto(plant, sim, tol=cfg.rto.tol, max_iter=cfg.rto.max_iter, expand=True)
+    assert mx.iterations == sx.iterations
+    np.testing.assert_allclose(mx.u, sx.u, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(mx.x, sx.x, rtol=1e-9, atol=1e-9)
+    assert abs(mx.objective - sx.objective) <= 1e-9 * max(1.0, abs(sx.objective))
+
+
 def test_rto_failure_raises_with_ipopt_status():
     cfg = config_from_dict({"plant": {"T_max": 324.0}})  # cannot hold T below 324 K
     plant = make_batch_reactor(cfg.plant)

@@ -94,3 +94,23 @@ def test_the_longest_chain_goes_first() -> None:
         "ilc_study": 2,
     }
     assert sorted(paths, key=paths.get, reverse=True)[:2] == ["pretrain", "baseline"]
+
+
+def test_critical_path_seconds_chain_the_cost_models(tmp_path) -> None:
+    """Each stage's critical path is its own estimate plus the longest path after it, from
+    the stages' cost models: what the pool and the sweep's Dask priorities rank by."""
+    from flows.registry import critical_path_seconds
+    from tasks._stage import estimate_seconds
+    from tasks.store import ArtifactStore
+    from tests.helpers import config
+
+    cfg, store, stages = config("quick"), ArtifactStore(tmp_path), load_stages(PIPELINE)
+    est = {st.spec.name: estimate_seconds(st.spec, cfg, store)[0] for st in stages}
+    paths = critical_path_seconds(stages, cfg, store)
+    assert paths["compare"] == est["compare"]
+    assert paths["online"] == est["online"] + paths["compare"]
+    assert paths["pretrain"] == est["pretrain"] + paths["online"]
+    assert paths["rto"] == est["rto"] + paths["ltv"]
+    assert max(paths, key=paths.get) == "rto"
+    among = critical_path_seconds(stages, cfg, store, among={"pretrain", "online"})
+    assert among == {"pretrain": est["pretrain"] + est["online"], "online": est["online"]}
