@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -46,12 +47,19 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--scenarios", nargs="+", default=["paper", "stationary"])
     ap.add_argument("--grid", choices=sorted(GRIDS), default="small")
+    ap.add_argument(
+        "--repeat", type=int, default=1, help="pairs of runs (1 worker, then 2), medians printed"
+    )
     args = ap.parse_args()
-    t1 = timed_sweep(1, args.seeds, args.scenarios, GRIDS[args.grid])
-    t2 = timed_sweep(2, args.seeds, args.scenarios, GRIDS[args.grid])
+    runs: dict[int, list[float]] = {1: [], 2: []}
+    for i in range(args.repeat):
+        for workers in (1, 2):
+            runs[workers].append(timed_sweep(workers, args.seeds, args.scenarios, GRIDS[args.grid]))
+        print(f"pair {i + 1}: {runs[1][-1]:.1f} s / {runs[2][-1]:.1f} s", flush=True)
+    t1, t2 = (statistics.median(runs[w]) for w in (1, 2))
     n = len(args.seeds) * len(args.scenarios)
     print(f"grid {args.grid!r} {GRIDS[args.grid]}: {len(args.scenarios)} scenarios x ", end="")
-    print(f"{len(args.seeds)} seeds = {n} branches")
+    print(f"{len(args.seeds)} seeds = {n} branches, median of {args.repeat}")
     print(f"1 worker : {t1:7.1f} s")
     print(f"2 workers: {t2:7.1f} s")
     print(f"speed-up : {t1 / t2:7.2f}x")
