@@ -98,7 +98,7 @@ def solve_rto(  # long: its docstring; one NLP built and solved
     initial_u: float | FloatArray | None = None,
     tol: float = 1e-8,
     max_iter: int = 500,
-    expand: bool = False,
+    expand: bool = True,
 ) -> RTOResult:
     """Solve Eq. 56 by direct multiple shooting.
 
@@ -115,9 +115,10 @@ def solve_rto(  # long: its docstring; one NLP built and solved
         IPOPT tolerance and iteration limit.
     expand
         Expand the NLP's MX graph (the RK4 shooting steps) into scalar SX expressions
-        before solving. The same iterates either way (to ~1e-13 on the reactor); on
-        the reactor's 40 steps the expansion and its derivatives cost ~2.4 s, the
-        MX graph solves in ~0.15 s, so it is off by default.
+        before solving, as every stored artifact was computed. ``False`` solves the same
+        NLP on the MX graph in ~0.15 s instead of ~2.5 s on the reactor, to the same
+        optimum within ~1e-13, but not bit for bit, and the RL stages downstream turn that
+        difference into different agents; the stage keeps the expanded form.
 
     Returns
     -------

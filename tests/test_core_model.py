@@ -254,17 +254,20 @@ def test_rto_beats_every_feasible_constant_flow(paper_rto):
 
 @pytest.mark.parametrize("name", ["paper", "photo_quick"])
 def test_rto_on_the_mx_graph_finds_the_expanded_graphs_optimum(name):
-    """The RTO solves on CasADi's MX graph; expanding it to SX (the older, slower form)
-    must give the same optimum, iterate for iterate."""
+    """Solved on CasADi's MX graph (``expand=False``, 17x faster on the reactor) the RTO
+    reaches the optimum of the expanded SX form, iterate for iterate; the stage keeps the
+    expanded form, the one its stored artifacts were computed with, bit for bit."""
     cfg = config(name)
     plant = stages.model_plant(cfg)
     sim = stages.make_simulator(cfg, plant)
-    mx = solve_rto(plant, sim, tol=cfg.rto.tol, max_iter=cfg.rto.max_iter)
-    sx = solve_rto(plant, sim, tol=cfg.rto.tol, max_iter=cfg.rto.max_iter, expand=True)
+    sx = solve_rto(plant, sim, tol=cfg.rto.tol, max_iter=cfg.rto.max_iter)
+    mx = solve_rto(plant, sim, tol=cfg.rto.tol, max_iter=cfg.rto.max_iter, expand=False)
     assert mx.iterations == sx.iterations
     np.testing.assert_allclose(mx.u, sx.u, rtol=0, atol=1e-9)
     np.testing.assert_allclose(mx.x, sx.x, rtol=1e-9, atol=1e-9)
     assert abs(mx.objective - sx.objective) <= 1e-9 * max(1.0, abs(sx.objective))
+    _x, u = stages.nominal_from_tables(plant, stages.run_rto(cfg).tables)
+    assert np.array_equal(u, sx.u)
 
 
 def test_rto_failure_raises_with_ipopt_status():
