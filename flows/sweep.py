@@ -212,8 +212,8 @@ def _drain_dask_workers() -> None:
         from prefect.context import FlowRunContext
 
         ctx = FlowRunContext.get()
-        assert ctx is not None, "not in a flow run"
-        ctx.task_runner.client.run(drain_prefect_services)  # the runner's own client
+        if ctx is not None:  # prefect-dask's client is not Dask's default one
+            ctx.task_runner.client.run(drain_prefect_services)
     except Exception as err:  # nothing to drain, or the cluster is already closing
         get_run_logger().debug("Dask workers not drained: %s", err)
 
