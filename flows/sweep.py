@@ -180,7 +180,9 @@ def _submit(
     """
     import dask
 
-    store = default_store()
+    # one estimate for all branches (each reads every stage's history from the store): a
+    # priority only orders the tasks, and the registered scenarios change no run size
+    seconds = critical_path_seconds(list(stages.values()), branches[0].cfg, default_store())
     shared: dict[str, Any] = {}
     for name in SHARED:
         st = stages[name]
@@ -192,7 +194,6 @@ def _submit(
     out = []
     for b in branches:
         futures: dict[str, Any] = dict(shared)
-        seconds = critical_path_seconds(list(stages.values()), b.cfg, store)
         for name, st in stages.items():
             if name in SHARED:
                 continue
