@@ -11,13 +11,17 @@ overrides, a data folder of its own) and classified:
   wrong result behind;
 - **stuck**: a command did not end within its time limit.
 
-Run (about 15 minutes on 2 cores)::
+Run (about 4-5 minutes on 2 cores, 7 with ``--jobs 1``)::
 
-    .venv/bin/python benchmarks/fault_injection.py [--workdir DIR]
+    .venv/bin/python benchmarks/fault_injection.py [--workdir DIR] [--jobs 2]
 
-It prints one row per fault and a total; the exit code is 1 if anything was silently
-wrong or stuck. Disk-full and read-only cases mount a small tmpfs and need root; without
-it they are reported as not tried.
+The faults form two independent streams, each on data folders of its own: the damage,
+tracking-store and refresh-race rows on the reference run's folder; the kill rows, the
+two cold runs and the bad inputs on theirs. ``--jobs 2`` (the default) runs the two
+streams at the same time; the disk faults come last, alone (they mount and unmount). It
+prints one row per fault and a total, in the same order whatever ``--jobs``; the exit
+code is 1 if anything was silently wrong or stuck. Disk-full and read-only cases mount a
+small tmpfs and need root; without it they are reported as not tried.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import sqlite3
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -68,7 +73,8 @@ class Row:
 
 
 def log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+    who = threading.current_thread().name
+    print(f"[{time.strftime('%H:%M:%S')}] {who}: {msg}", file=sys.stderr, flush=True)
 
 
 def env_for(data: Path, **extra: str) -> dict[str, str]:
@@ -384,7 +390,7 @@ st.write("victim", "e" * 64, out, version=1, config={{}}, upstream={{}})
     return tmp.is_dir() and any(tmp.iterdir())
 
 
-def kill_matrix(data: Path, reference: dict, rows: list[Row]) -> None:
+def kill_matrix(data: Path, reference: Callable[[], dict], rows: list[Row]) -> None:
     """kill -9 of the main process at each point of a run, on one fresh data folder.
 
     The runs compute one stage after the other, and each killed run gets one stage further
@@ -393,8 +399,9 @@ def kill_matrix(data: Path, reference: dict, rows: list[Row]) -> None:
     with two stage processes and is killed while they compute (its workers must go with
     it, and the next run finds the stages they did not store missing).
     After each kill no process of the run may be left; at the end one more run must
-    complete with every stage verified and equal to the reference, and no run may still
-    be RUNNING in MLflow or Prefect.
+    complete with every stage verified and equal to the reference (``reference()``, which
+    may wait for the reference run of the other stream), and no run may still be RUNNING
+    in MLflow or Prefect.
     """
     kill_rows = []
     points = [(w, p, {}) for w, p in KILL_POINTS]
@@ -427,9 +434,9 @@ def kill_matrix(data: Path, reference: dict, rows: list[Row]) -> None:
             r.stuck = 1
         return
     ml, pf = runs_left_running(data)
-    after = snapshot(data)
+    after, ref = snapshot(data), reference()
     ok = all(after[s]["status"] == "hit" for s in STAGES)
-    same = ok and all(same_values(reference[s]["metrics"], after[s]["metrics"]) for s in STAGES)
+    same = ok and all(same_values(ref[s]["metrics"], after[s]["metrics"]) for s in STAGES)
     tmp = list((data / "artifacts").glob("*/.tmp/*"))
     final_ok = res.returncode == 0 and same and ml == 0 and pf == 0 and not tmp
     for r in kill_rows:
@@ -660,40 +667,109 @@ def table(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+class Reference:
+    """The reference run's snapshot, set by one stream and awaited by the other."""
+
+    def __init__(self) -> None:
+        self._done = threading.Event()
+        self._value: dict | None = None
+
+    def set(self, value: dict | None) -> None:
+        self._value = value
+        self._done.set()
+
+    def __call__(self) -> dict:
+        self._done.wait()
+        if self._value is None:
+            raise SystemExit("the reference run failed (see above)")
+        return self._value
+
+
+def on_the_reference_folder(data: Path, parts: set[str], ref: Reference, rows: list[Row]) -> None:
+    """The reference run, then the faults that start from its store."""
+    log(f"reference run in {data}")
+    first = ilcirl(data, *run_args())
+    if first is None or first.returncode != 0:
+        ref.set(None)
+        raise SystemExit(f"the reference run failed:\n{first.stderr[-3000:] if first else 'stuck'}")
+    ref.set(snapshot(data))
+    if "damage" in parts:
+        damage_matrix(data, rows)
+        mlflow_damage(data, rows)
+    if "concurrency" in parts:
+        concurrency(data, rows)
+
+
+def on_folders_of_their_own(work: Path, parts: set[str], ref: Reference, rows: list[Row]) -> None:
+    """The kill points and the two cold runs (fresh folders), the bad inputs (one folder
+    each)."""
+    if "kill" in parts:
+        kill_matrix(work / "kills", ref, rows)
+    if "concurrency" in parts:
+        concurrent_cold_runs(work / "store", rows)
+    if "config" in parts:
+        bad_configs(work, rows)
+
+
+def in_streams(jobs: int, streams: list[Callable[[list[Row]], None]]) -> list[Row]:
+    """Run the streams (``jobs`` at a time, in threads: each waits on its subprocesses) and
+    return their rows in stream order; an exception in any stream is raised here."""
+    rows: list[list[Row]] = [[] for _ in streams]
+    errors: list[BaseException] = []
+
+    def one(i: int) -> None:
+        try:
+            streams[i](rows[i])
+        except BaseException as err:  # re-raised in the caller's thread
+            errors.append(err)
+
+    for start in range(0, len(streams), jobs):
+        threads = [
+            threading.Thread(target=one, args=(i,), name=f"stream {i + 1}")
+            for i in range(start, min(start + jobs, len(streams)))
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    if errors:
+        raise errors[0]
+    return [r for stream in rows for r in stream]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", type=Path, default=None, help="where the data folders go")
     parser.add_argument(
         "--only", choices=["damage", "kill", "concurrency", "config", "disk"], action="append"
     )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        choices=[1, 2],
+        default=2,
+        help="streams of faults at the same time (default 2; the table is the same)",
+    )
     args = parser.parse_args()
     work = args.workdir or Path(tempfile.mkdtemp(prefix="ilcirl-faults-"))
     work.mkdir(parents=True, exist_ok=True)
     parts = set(args.only or ["damage", "kill", "concurrency", "config", "disk"])
     KEYS.update(keys_of([a for a in SMALL if a != "--set"]))
-    rows: list[Row] = []
     t0 = time.monotonic()
-    data = work / "store"
-    log(f"reference run in {data}")
-    first = ilcirl(data, *run_args())
-    if first is None or first.returncode != 0:
-        raise SystemExit(f"the reference run failed:\n{first.stderr[-3000:] if first else 'stuck'}")
-    reference = snapshot(data)
-    if "damage" in parts:
-        damage_matrix(data, rows)
-        mlflow_damage(data, rows)
-    if "concurrency" in parts:
-        concurrency(data, rows)
-        concurrent_cold_runs(data, rows)
-    if "kill" in parts:
-        kill_matrix(work / "kills", reference, rows)
-    if "config" in parts:
-        bad_configs(work, rows)
+    ref = Reference()
+    rows = in_streams(
+        args.jobs,
+        [
+            lambda rows: on_the_reference_folder(work / "store", parts, ref, rows),
+            lambda rows: on_folders_of_their_own(work, parts, ref, rows),
+        ],
+    )
     if "disk" in parts:
         disk_faults(work, rows)
     print(table(rows))
     print(
-        f"\n{time.monotonic() - t0:.0f} s; command: .venv/bin/python benchmarks/fault_injection.py"
+        f"\n{time.monotonic() - t0:.0f} s with --jobs {args.jobs}; "
+        "command: .venv/bin/python benchmarks/fault_injection.py"
     )
     for r in rows:
         for note in r.notes:

@@ -7,6 +7,8 @@
 - :func:`serve` serves deployments until SIGINT or SIGTERM, and then stops promptly: the
   running flow runs are interrupted (SIGKILL after a grace period), the runner's loops are
   cancelled, and no child process is left.
+- :func:`seed_database` starts a fresh data folder's Prefect database as a copy of the
+  empty, migrated one this machine keeps (:func:`keep_template`), instead of migrating it.
 - :func:`reap_dead_flow_runs` marks flow runs whose process was killed as ``Crashed`` (each
   flow run started through :func:`prefect_api` is tagged with its process's liveness lock).
 """
@@ -16,14 +18,17 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import shutil
 import signal
 import socket
+import sqlite3
 import sys
 import threading
 import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 from tasks import _locks
@@ -130,6 +135,95 @@ def start_temporary_server(
     raise PrefectApiError("the temporary Prefect server could not be started (3 attempts)")
 
 
+# ------------------------------------------------------- a fresh database, migrated once
+def sqlite_database() -> Path | None:
+    """The file of Prefect's database when it is SQLite (the default, ``PREFECT_HOME``'s
+    ``prefect.db``); ``None`` for any other database."""
+    from prefect.settings import get_current_settings
+
+    url = get_current_settings().server.database.connection_url
+    raw = url.get_secret_value() if url is not None else ""
+    prefix = "sqlite+aiosqlite:///"
+    path = raw[len(prefix) :] if raw.startswith(prefix) else ""
+    if not path or path.startswith((":memory:", "file:")) or "?" in path:
+        return None
+    return Path(path)
+
+
+def empty_database_template() -> Path:
+    """Where this machine keeps Prefect's empty, migrated database for this Prefect version."""
+    import prefect
+
+    return get_settings().cache_dir / f"prefect-{prefect.__version__}-empty.db"
+
+
+def _is_empty_and_migrated(db: Path) -> bool:
+    """An intact SQLite file at a migration revision with its block types and no flow run."""
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as con:
+            ok = con.execute("PRAGMA quick_check").fetchone()[0] == "ok"
+            revisions = con.execute("SELECT count(*) FROM alembic_version").fetchone()[0]
+            blocks = con.execute("SELECT count(*) FROM block_type").fetchone()[0]
+            runs = con.execute("SELECT count(*) FROM flow_run").fetchone()[0]
+    except sqlite3.Error:
+        return False
+    return bool(ok and revisions == 1 and blocks > 0 and runs == 0)
+
+
+def seed_database(db: Path, template: Path) -> bool:
+    """Start a database that does not exist yet as a copy of ``template`` (if it is intact).
+
+    A fresh SQLite database is otherwise built by Prefect's migrations and block
+    registration when its server first starts (about 13 s here; 4 s on a copy). The
+    server still checks the copy's migration revision on start and upgrades it if needed.
+    A damaged template is deleted (the next fresh start makes a new one).
+
+    Returns
+    -------
+    bool
+        Whether ``db`` was created from the template.
+    """
+    if db.exists() or not template.is_file():
+        return False
+    if not _is_empty_and_migrated(template):
+        log.info("ignoring the damaged Prefect database template %s", template)
+        template.unlink(missing_ok=True)
+        return False
+    db.parent.mkdir(parents=True, exist_ok=True)
+    part = db.with_name(f"{db.name}.{os.getpid()}.seed")
+    try:
+        shutil.copyfile(template, part)
+        os.replace(part, db)  # never a half-copied database under the real name
+    finally:
+        part.unlink(missing_ok=True)
+    log.info("Prefect database: a copy of the migrated empty one in %s", template.parent)
+    return True
+
+
+def keep_template(db: Path, template: Path) -> None:
+    """Snapshot a database its server has just migrated (before any run) as ``template``.
+
+    The copy is taken with SQLite's online backup (consistent while the server runs) into
+    a file of its own, checked, then renamed into place; any failure only means that the
+    next fresh data folder migrates again.
+    """
+    part = template.with_name(f"{template.name}.{os.getpid()}.part")
+    try:
+        template.parent.mkdir(parents=True, exist_ok=True)
+        with (
+            contextlib.closing(sqlite3.connect(db)) as src,
+            contextlib.closing(sqlite3.connect(part)) as dst,
+        ):
+            src.backup(dst)
+            dst.execute("PRAGMA journal_mode=DELETE")  # one self-contained file (no -wal)
+        if _is_empty_and_migrated(part):
+            os.replace(part, template)
+    except (OSError, sqlite3.Error) as err:
+        log.debug("no Prefect database template kept at %s: %s", template, err)
+    finally:
+        part.unlink(missing_ok=True)
+
+
 def drain_prefect_services(timeout_s: float = 10.0) -> None:
     """Deliver the logs and events this process still holds for the Prefect API.
 
@@ -152,8 +246,9 @@ def prefect_api(
     """One Prefect API for this process and every worker process it starts.
 
     With ``PREFECT_API_URL`` set, that server is checked and used. Otherwise a temporary
-    server is started (one process at a time: a fresh database is migrated on first start)
-    and exported as ``PREFECT_API_URL``; it is stopped on leaving, after this process's
+    server is started (one process at a time: a fresh database is migrated on first start,
+    or copied from this machine's migrated empty one, :func:`seed_database`) and exported
+    as ``PREFECT_API_URL``; it is stopped on leaving, after this process's
     queued logs and events were delivered, and it dies with this process in any case.
     ``while_starting()`` (if given) is called before the API is used: while the temporary
     server boots, or before a configured one is checked.
@@ -179,7 +274,12 @@ def prefect_api(
             drain_prefect_services()
         return
     with _locks.file_lock(get_settings().locks_dir / "prefect-server.lock", "Prefect start"):
+        db, template = sqlite_database(), empty_database_template()
+        fresh = db is not None and not db.exists()
+        seeded = fresh and db is not None and seed_database(db, template)
         server, url = start_temporary_server(timeout_s, while_starting)
+        if fresh and not seeded and db is not None:
+            keep_template(db, template)
     os.environ["PREFECT_API_URL"] = url
     try:
         with temporary_settings({PREFECT_API_URL: url}):

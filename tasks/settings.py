@@ -21,6 +21,10 @@ environment variable             what                                         de
                                  (with an ``http(s)`` tracking server: unset
                                  means the server's own artifact store)
 ``ILCIRL_EXPERIMENT``            MLflow experiment name                       ``ilcirl``
+``ILCIRL_CACHE_DIR``             derived files every data folder of this      ``~/.cache/ilcirl``
+                                 machine may copy (an empty, migrated         (``$XDG_CACHE_HOME``
+                                 Prefect database per Prefect version);       if set)
+                                 always safe to delete
 ===============================  ===========================================  ==============
 
 ``<repo>`` is the source checkout this package was installed from (editable install), so
@@ -59,6 +63,12 @@ def _repo_root() -> Path:
     return Path.cwd().resolve()
 
 
+def _user_cache() -> Path:
+    """``$XDG_CACHE_HOME``, else ``~/.cache`` (the XDG base-directory default)."""
+    raw = os.environ.get("XDG_CACHE_HOME", "").strip()
+    return Path(raw).expanduser().resolve() if raw else Path.home() / ".cache"
+
+
 def _path_env(name: str, default: Path) -> Path:
     raw = os.environ.get(name, "").strip()
     return Path(raw).expanduser().resolve() if raw else default
@@ -94,6 +104,9 @@ class Settings:
         ``ILCIRL_MLFLOW_ARTIFACTS`` is set.
     experiment
         MLflow experiment name.
+    cache_dir
+        Derived files shared by the data folders of this machine (nothing in it is state:
+        deleting it only makes the next fresh data folder slower to start).
     """
 
     repo_root: Path
@@ -106,6 +119,7 @@ class Settings:
     experiment: str
     store_url: str = ""
     store_explicit: bool = False
+    cache_dir: Path = Path()
 
     @classmethod
     def from_env(cls) -> Settings:
@@ -135,6 +149,7 @@ class Settings:
             experiment=os.environ.get("ILCIRL_EXPERIMENT", "").strip() or "ilcirl",
             store_url=store_url or str(artifact_root),
             store_explicit=bool(store_url or os.environ.get("ILCIRL_ARTIFACT_ROOT", "").strip()),
+            cache_dir=_path_env("ILCIRL_CACHE_DIR", _user_cache() / "ilcirl"),
         )
 
     @property

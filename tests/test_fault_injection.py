@@ -1,8 +1,9 @@
 """The fault-injection matrix (``benchmarks/fault_injection.py``), end to end.
 
-About 15 minutes: damaged artifacts of every kind, a damaged tracking store, kill -9 at ten
-points of a run and inside a write, two concurrent runs with a refresh, the bad-input list,
-a full disk and a read-only root (those two need root to mount a tmpfs).
+About 4-5 minutes (two streams of faults at once): damaged artifacts of every kind, a
+damaged tracking store, kill -9 at ten points of a run and inside a write, two concurrent
+runs with a refresh, the bad-input list, a full disk and a read-only root (those two need
+root to mount a tmpfs).
 """
 
 from __future__ import annotations

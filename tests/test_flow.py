@@ -17,7 +17,7 @@ from ilcirl_core.config import load_config
 from tasks._stage import default_store
 from tasks.settings import Settings, get_settings
 from tasks.store import ArtifactStore
-from tests.conftest import QUICK
+from tests.conftest import QUICK, QUICK_SMALL
 
 ILCIRL = Path(sys.executable).with_name("ilcirl")
 
@@ -256,6 +256,7 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
         k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_", "MLFLOW_"))
     }
     cmd = [str(ILCIRL), "run", "--config", str(QUICK)]
+    cmd += [arg for o in QUICK_SMALL for arg in ("--set", o)]
     logs = {}
     for workers in ("1", "2"):
         run_env = env | {"ILCIRL_DATA_DIR": str(tmp_path / workers), "ILCIRL_WORKERS": workers}
@@ -263,6 +264,8 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
         logs[workers] = res.stdout + res.stderr
         assert res.returncode == 0, logs[workers][-3000:]
     assert "side by side" not in logs["1"]
+    # the second fresh data folder's Prefect database: a copy of the one the first migrated
+    assert "Prefect database: a copy of the migrated empty one" in logs["2"]
     side = "computing ['baseline', 'compare', 'ilc_study', 'online', 'pretrain'] side by side"
     assert f"{side} in 2 processes" in logs["2"]
     spans = _intervals(logs["2"])

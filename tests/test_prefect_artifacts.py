@@ -202,9 +202,12 @@ def _start_serve(tmp_path: Path, url: str, cron: str) -> Any:
     cmd += ["--cron", cron]
     for o in QUICK_SMALL:
         cmd += ["--set", o]
+    env = {**_base_env(), "ILCIRL_DATA_DIR": str(tmp_path / "data"), "PREFECT_API_URL": url}
+    # the runner looks for due runs every 2 s rather than Prefect's default 10 s
+    env["PREFECT_RUNNER_POLL_FREQUENCY"] = "2"
     return subprocess.Popen(
         cmd,
-        env={**_base_env(), "ILCIRL_DATA_DIR": str(tmp_path / "data"), "PREFECT_API_URL": url},
+        env=env,
         cwd=tmp_path,
         stdout=(tmp_path / "serve.log").open("w"),
         stderr=subprocess.STDOUT,
@@ -240,22 +243,42 @@ def test_serve_stops_promptly_on_a_signal(
     prefect_server: str, tmp_path: Path, signame: str, with_run: bool
 ) -> None:
     """``ilcirl serve`` exits within a few seconds of SIGINT or SIGTERM, idle or with a
-    scheduled run in progress, and leaves no process behind (the run is reported crashed)."""
+    run of its deployment in progress, and leaves no process behind (the run is reported
+    crashed). The run is requested through the API (``prefect deployment run`` does the
+    same) rather than awaited from the cron: the runner treats both alike, and the cron
+    path has a test of its own below."""
     import os
     import signal
     import time
 
-    cron = "* * * * *" if with_run else "0 3 1 1 *"
-    serve = _start_serve(tmp_path, prefect_server, cron)
+    from prefect import get_client
+    from prefect.client.schemas.filters import DeploymentFilter, DeploymentFilterName
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    serve = _start_serve(tmp_path, prefect_server, "0 3 1 1 *")
     log = tmp_path / "serve.log"
     try:
-        needle = "Beginning flow run" if with_run else "polling for scheduled runs"
         end = time.monotonic() + 240
-        while needle not in log.read_text():
-            assert serve.poll() is None, log.read_text()[-3000:]
-            assert time.monotonic() < end, f"no {needle!r} within 4 min"
-            time.sleep(0.2)
+
+        def wait_for(needle: str) -> None:
+            while needle not in log.read_text():
+                assert serve.poll() is None, log.read_text()[-3000:]
+                assert time.monotonic() < end, f"no {needle!r} within 4 min"
+                time.sleep(0.2)
+
+        wait_for("polling for scheduled runs")
         if with_run:  # into the stages: the flow-run process is computing
+            with (
+                temporary_settings({PREFECT_API_URL: prefect_server}),
+                get_client(sync_client=True) as client,
+            ):
+                (dep,) = client.read_deployments(
+                    deployment_filter=DeploymentFilter(
+                        name=DeploymentFilterName(any_=["scheduled"])
+                    )
+                )
+                client.create_flow_run_from_deployment(dep.id)
+            wait_for("Beginning flow run")
             while "not in store, computing" not in log.read_text():
                 assert time.monotonic() < end and serve.poll() is None
                 time.sleep(0.2)

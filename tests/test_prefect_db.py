@@ -1,0 +1,118 @@
+"""A fresh data folder's Prefect database: copied from this machine's migrated empty one.
+
+The unit tests use a stand-in database with the three tables the checks read; the slow
+test starts Prefect's real temporary server on two fresh data folders.
+"""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tasks.prefect_server import _is_empty_and_migrated, keep_template, seed_database
+from tests.conftest import REPO
+
+
+def _stand_in(path: Path, *, runs: int = 0, wal: bool = False) -> Path:
+    """A database shaped like Prefect's where the checks look (revision, blocks, runs)."""
+    with sqlite3.connect(path) as con:
+        if wal:
+            con.execute("PRAGMA journal_mode=WAL")
+        con.execute("CREATE TABLE alembic_version (version_num TEXT)")
+        con.execute("INSERT INTO alembic_version VALUES ('27d8f4e1a6c9')")
+        con.execute("CREATE TABLE block_type (id TEXT, name TEXT)")
+        con.executemany("INSERT INTO block_type VALUES (?, ?)", [("1", "a"), ("2", "b")])
+        con.execute("CREATE TABLE flow_run (id TEXT)")
+        con.executemany("INSERT INTO flow_run VALUES (?)", [(str(i),) for i in range(runs)])
+    return path
+
+
+def _rows(db: Path) -> list[tuple]:
+    with sqlite3.connect(db) as con:
+        return con.execute("SELECT name FROM block_type ORDER BY id").fetchall()
+
+
+def test_a_fresh_database_is_a_copy_of_an_intact_template(tmp_path: Path) -> None:
+    template = _stand_in(tmp_path / "template.db")
+    db = tmp_path / "home" / "prefect.db"
+    assert seed_database(db, template)
+    assert db.read_bytes() == template.read_bytes()
+    assert [p.name for p in db.parent.iterdir()] == ["prefect.db"]  # no partial copy left
+    # an existing database is never replaced
+    db.write_bytes(b"the user's database")
+    assert not seed_database(db, template)
+    assert db.read_bytes() == b"the user's database"
+
+
+@pytest.mark.parametrize("damage", ["truncated", "not sqlite", "has a flow run", "no blocks"])
+def test_a_damaged_or_used_template_is_not_copied_and_is_removed(
+    tmp_path: Path, damage: str
+) -> None:
+    template = _stand_in(tmp_path / "template.db", runs=int(damage == "has a flow run"))
+    if damage == "truncated":
+        template.write_bytes(template.read_bytes()[:1500])
+    elif damage == "not sqlite":
+        template.write_bytes(b"x" * 4096)
+    elif damage == "no blocks":
+        with sqlite3.connect(template) as con:
+            con.execute("DELETE FROM block_type")
+    db = tmp_path / "home" / "prefect.db"
+    assert not _is_empty_and_migrated(template)
+    assert not seed_database(db, template)
+    assert not db.exists() and not template.exists()
+
+
+def test_the_template_is_one_consistent_file_of_the_migrated_database(tmp_path: Path) -> None:
+    db = _stand_in(tmp_path / "prefect.db", wal=True)
+    template = tmp_path / "cache" / "empty.db"
+    keep_template(db, template)
+    assert _is_empty_and_migrated(template) and _rows(template) == _rows(db)
+    assert sorted(p.name for p in template.parent.iterdir()) == ["empty.db"]  # no -wal
+    # a database that already holds a run is not kept
+    used = _stand_in(tmp_path / "used.db", runs=1)
+    keep_template(used, tmp_path / "cache2" / "empty.db")
+    assert not (tmp_path / "cache2" / "empty.db").exists()
+    assert list((tmp_path / "cache2").iterdir()) == []
+
+
+_START = """
+import logging, sys, time
+logging.basicConfig(level=logging.INFO, stream=sys.stdout, format="%(message)s")
+from tasks.prefect_server import prefect_api
+with prefect_api() as url:
+    from prefect import get_client
+    with get_client(sync_client=True) as client:
+        print("block types:", len(client.read_block_types()))
+"""
+
+
+@pytest.mark.slow
+def test_the_second_fresh_data_folder_starts_on_the_first_ones_migration(tmp_path: Path) -> None:
+    """The first fresh start migrates and keeps the template; the second copies it, and
+    its server serves the same block types."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_"))}
+    env["ILCIRL_CACHE_DIR"] = str(tmp_path / "cache")
+    outs = []
+    for name in ("first", "second"):
+        run_env = {**env, "ILCIRL_DATA_DIR": str(tmp_path / name)}
+        res = subprocess.run(
+            [sys.executable, "-c", _START],
+            env=run_env,
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+        outs.append(res.stdout)
+    (template,) = (tmp_path / "cache").iterdir()
+    assert _is_empty_and_migrated(template), template
+    assert "a copy of the migrated empty one" not in outs[0]
+    assert "a copy of the migrated empty one" in outs[1]
+    blocks = [ln for out in outs for ln in out.splitlines() if ln.startswith("block types:")]
+    assert len(blocks) == 2 and blocks[0] == blocks[1] and blocks[0] != "block types: 0"
