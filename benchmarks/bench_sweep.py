@@ -1,6 +1,9 @@
 """Does the sweep scale with Dask workers? The same small grid on 1 and 2 workers.
 
-Each run uses a fresh, empty artifact store (so every stage computes) and no MLflow.
+The benchmark works in a data folder of its own (``ILCIRL_DATA_DIR`` in a temporary
+folder: a Prefect database holding only its own runs, its sweep summaries not in the
+repository's ``data/``), whose Prefect database is created before the first timed run;
+each run uses a fresh, empty artifact store (so every stage computes) and no MLflow.
 The default grid is the quick config with fewer episodes (``SMALL``: each stage takes
 about a second, so the fixed costs of a sweep weigh most); ``--grid quick`` runs the quick
 config as it is.
@@ -42,6 +45,18 @@ def timed_sweep(
         return time.perf_counter() - t0
 
 
+def prepare_data_folder() -> Path:
+    """A temporary data folder for the whole benchmark, with its Prefect database made
+    (migrated or copied) by one untimed start of the temporary server."""
+    data = Path(tempfile.mkdtemp(prefix="ilcirl-bench-data-"))
+    os.environ["ILCIRL_DATA_DIR"] = str(data)  # before anything imports Prefect
+    from tasks.prefect_server import prefect_api
+
+    with prefect_api():
+        pass
+    return data
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
@@ -51,6 +66,7 @@ def main() -> None:
         "--repeat", type=int, default=1, help="pairs of runs (1 worker, then 2), medians printed"
     )
     args = ap.parse_args()
+    print(f"data folder: {prepare_data_folder()}")
     runs: dict[int, list[float]] = {1: [], 2: []}
     for i in range(args.repeat):
         for workers in (1, 2):
