@@ -26,6 +26,7 @@ import subprocess
 import time
 import urllib.error
 import urllib.request
+import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -45,6 +46,13 @@ if TYPE_CHECKING:
     from tasks.objstore import ObjectStore
 
 log = logging.getLogger("ilcirl.tracking")
+
+# Two of MLflow's hints that say nothing about what this project logs, printed once per
+# table on every run otherwise: its local artifact dataset source is registered twice (it
+# picks that class either way), and integer columns cannot hold missing values (the
+# tables and the controller's batch/step inputs never have any).
+warnings.filterwarnings("ignore", "The specified dataset source can be interpreted", UserWarning)
+warnings.filterwarnings("ignore", "Hint: Inferred schema contains integer", UserWarning)
 
 #: experiment tag MLflow's UI reads to open an experiment in its machine-learning view
 #: (runs table) rather than the GenAI one (traces); MLflow sets it itself when a user

@@ -100,3 +100,24 @@ def quick_run(prefect_harness: None, tmp_path_factory: pytest.TempPathFactory) -
         "cwd_after": sorted(p.name for p in cwd.iterdir()),
         "env_after": env_after,
     }
+
+
+#: test files that take minutes, longest first: handed to the two test processes before
+#: the others (``-n 2 --dist loadfile`` gives out files in collection order), so neither
+#: process starts one of them while the other is about to finish
+HEAVY_FIRST = (
+    "test_fault_injection.py",
+    "test_cluster.py",
+    "test_ui_browser.py",
+    "test_prefect_artifacts.py",
+    "test_flow.py",
+    "test_sweep.py",
+    "test_processes.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Collect the heavy files first (in the order of :data:`HEAVY_FIRST`), the rest after
+    them in their usual order; within a file the order is unchanged."""
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
