@@ -185,17 +185,21 @@ def seed_database(db: Path, template: Path) -> bool:
     """
     if db.exists() or not template.is_file():
         return False
-    if not _is_empty_and_migrated(template):
-        log.info("ignoring the damaged Prefect database template %s", template)
-        template.unlink(missing_ok=True)
-        return False
-    db.parent.mkdir(parents=True, exist_ok=True)
     part = db.with_name(f"{db.name}.{os.getpid()}.seed")
     try:
+        if not _is_empty_and_migrated(template):
+            log.info("ignoring the damaged Prefect database template %s", template)
+            template.unlink(missing_ok=True)
+            return False
+        db.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(template, part)
         os.replace(part, db)  # never a half-copied database under the real name
+    except OSError as err:  # the server migrates a fresh database instead
+        log.info("Prefect database template %s not used: %s", template, err)
+        return False
     finally:
-        part.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            part.unlink()
     log.info("Prefect database: a copy of the migrated empty one in %s", template.parent)
     return True
 
@@ -221,7 +225,8 @@ def keep_template(db: Path, template: Path) -> None:
     except (OSError, sqlite3.Error) as err:
         log.debug("no Prefect database template kept at %s: %s", template, err)
     finally:
-        part.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            part.unlink()
 
 
 def drain_prefect_services(timeout_s: float = 10.0) -> None:

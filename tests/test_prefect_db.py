@@ -49,6 +49,13 @@ def test_a_fresh_database_is_a_copy_of_an_intact_template(tmp_path: Path) -> Non
     assert db.read_bytes() == b"the user's database"
 
 
+def test_a_copy_that_cannot_be_made_leaves_the_migration_to_the_server(tmp_path: Path) -> None:
+    template = _stand_in(tmp_path / "template.db")
+    (tmp_path / "home").write_text("a file where the Prefect home should be")
+    assert not seed_database(tmp_path / "home" / "prefect.db", template)
+    assert _is_empty_and_migrated(template)  # an intact template is kept
+
+
 @pytest.mark.parametrize("damage", ["truncated", "not sqlite", "has a flow run", "no blocks"])
 def test_a_damaged_or_used_template_is_not_copied_and_is_removed(
     tmp_path: Path, damage: str
