@@ -688,11 +688,15 @@ class Reference:
 def on_the_reference_folder(data: Path, parts: set[str], ref: Reference, rows: list[Row]) -> None:
     """The reference run, then the faults that start from its store."""
     log(f"reference run in {data}")
-    first = ilcirl(data, *run_args())
-    if first is None or first.returncode != 0:
-        ref.set(None)
-        raise SystemExit(f"the reference run failed:\n{first.stderr[-3000:] if first else 'stuck'}")
-    ref.set(snapshot(data))
+    value = None
+    try:  # the other stream waits for the reference: it is set however this ends
+        first = ilcirl(data, *run_args())
+        if first is None or first.returncode != 0:
+            tail = first.stderr[-3000:] if first else "stuck"
+            raise SystemExit(f"the reference run failed:\n{tail}")
+        value = snapshot(data)
+    finally:
+        ref.set(value)
     if "damage" in parts:
         damage_matrix(data, rows)
         mlflow_damage(data, rows)
@@ -724,8 +728,8 @@ def in_streams(jobs: int, streams: list[Callable[[list[Row]], None]]) -> list[Ro
             errors.append(err)
 
     for start in range(0, len(streams), jobs):
-        threads = [
-            threading.Thread(target=one, args=(i,), name=f"stream {i + 1}")
+        threads = [  # daemons: a Ctrl-C (it reaches the runs too) ends the script
+            threading.Thread(target=one, args=(i,), name=f"stream {i + 1}", daemon=True)
             for i in range(start, min(start + jobs, len(streams)))
         ]
         for t in threads:

@@ -78,22 +78,12 @@ def _local_cluster_kwargs(workers: int) -> dict[str, Any]:
 def start_local_cluster(workers: int) -> Any:
     """A local Dask cluster of ``workers`` single-thread processes, the first of which has
     imported what the stage tasks import (:func:`flows.sweep_workers.warm_worker`); the
-    others do it later, in the background (:func:`warm_other_workers`).
-
-    The worker processes are forked from a fork server (Dask's ``forkserver`` method)
-    rather than spawned: a spawned worker that has imported torch, SB3 and Prefect spends
-    2-4 s in Python's interpreter teardown when the cluster closes, at the end of every
-    sweep; a fork-server child ends with ``os._exit`` once its worker has closed (0.1 s).
-    The fork server is a fresh process, not this one, so nothing of this process's state
-    (threads, Prefect's clients) is forked.
-    """
-    import dask
+    others do it later, in the background (:func:`warm_other_workers`)."""
     from distributed import Client, LocalCluster
 
     from flows.sweep_workers import warm_worker
 
-    with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
-        cluster = LocalCluster(**_local_cluster_kwargs(workers))
+    cluster = LocalCluster(**_local_cluster_kwargs(workers))
     with Client(cluster) as client:
         first = next(iter(client.scheduler_info()["workers"]))
         client.run(warm_worker, workers=[first])

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import os
 import shutil
@@ -137,37 +138,51 @@ def start_temporary_server(
 
 # ------------------------------------------------------- a fresh database, migrated once
 def sqlite_database() -> Path | None:
-    """The file of Prefect's database when it is SQLite (the default, ``PREFECT_HOME``'s
-    ``prefect.db``); ``None`` for any other database."""
+    """The file of Prefect's database when it is the default one, SQLite in
+    ``PREFECT_HOME`` (``prefect.db``); ``None`` for a configured database of any kind."""
     from prefect.settings import get_current_settings
 
-    url = get_current_settings().server.database.connection_url
+    settings = get_current_settings()
+    url = settings.server.database.connection_url
     raw = url.get_secret_value() if url is not None else ""
-    prefix = "sqlite+aiosqlite:///"
-    path = raw[len(prefix) :] if raw.startswith(prefix) else ""
-    if not path or path.startswith((":memory:", "file:")) or "?" in path:
-        return None
-    return Path(path)
+    default = Path(settings.home) / "prefect.db"
+    return default if raw == f"sqlite+aiosqlite:///{default}" else None
 
 
 def empty_database_template() -> Path:
-    """Where this machine keeps Prefect's empty, migrated database for this Prefect version."""
+    """Where this machine keeps Prefect's empty, migrated database for this Prefect version
+    (its SHA-256 beside it, in ``<name>.sha256``)."""
     import prefect
 
     return get_settings().cache_dir / f"prefect-{prefect.__version__}-empty.db"
 
 
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def _is_empty_and_migrated(db: Path) -> bool:
-    """An intact SQLite file at a migration revision with its block types and no flow run."""
+    """An intact SQLite file at one migration revision, with block types and no flow run."""
     try:
-        with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as con:
-            ok = con.execute("PRAGMA quick_check").fetchone()[0] == "ok"
+        uri = f"{db.resolve().as_uri()}?mode=ro"  # quoted: '#', '%', '?' in a folder name
+        with contextlib.closing(sqlite3.connect(uri, uri=True)) as con:
+            con.text_factory = bytes  # a damaged schema must not fail on decoding
+            ok = con.execute("PRAGMA integrity_check").fetchall() == [(b"ok",)]
             revisions = con.execute("SELECT count(*) FROM alembic_version").fetchone()[0]
             blocks = con.execute("SELECT count(*) FROM block_type").fetchone()[0]
             runs = con.execute("SELECT count(*) FROM flow_run").fetchone()[0]
-    except sqlite3.Error:
+    except (sqlite3.Error, OSError, ValueError):
         return False
     return bool(ok and revisions == 1 and blocks > 0 and runs == 0)
+
+
+def _template_intact(template: Path) -> bool:
+    """The template's bytes match the SHA-256 kept with it, and it is a migrated database."""
+    try:
+        kept = template.with_name(template.name + ".sha256").read_text().strip()
+        return kept == _sha256(template) and _is_empty_and_migrated(template)
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 def seed_database(db: Path, template: Path) -> bool:
@@ -176,7 +191,8 @@ def seed_database(db: Path, template: Path) -> bool:
     A fresh SQLite database is otherwise built by Prefect's migrations and block
     registration when its server first starts (about 13 s here; 4 s on a copy). The
     server still checks the copy's migration revision on start and upgrades it if needed.
-    A damaged template is deleted (the next fresh start makes a new one).
+    A template whose bytes no longer match its SHA-256 is deleted (the next fresh start
+    makes a new one); whatever goes wrong, the server migrates a fresh database instead.
 
     Returns
     -------
@@ -187,14 +203,15 @@ def seed_database(db: Path, template: Path) -> bool:
         return False
     part = db.with_name(f"{db.name}.{os.getpid()}.seed")
     try:
-        if not _is_empty_and_migrated(template):
+        if not _template_intact(template):
             log.info("ignoring the damaged Prefect database template %s", template)
-            template.unlink(missing_ok=True)
+            for path in (template, template.with_name(template.name + ".sha256")):
+                path.unlink(missing_ok=True)
             return False
         db.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(template, part)
-        os.replace(part, db)  # never a half-copied database under the real name
-    except OSError as err:  # the server migrates a fresh database instead
+        os.link(part, db)  # never a half-copied database, never over an existing one
+    except OSError as err:
         log.info("Prefect database template %s not used: %s", template, err)
         return False
     finally:
@@ -208,10 +225,11 @@ def keep_template(db: Path, template: Path) -> None:
     """Snapshot a database its server has just migrated (before any run) as ``template``.
 
     The copy is taken with SQLite's online backup (consistent while the server runs) into
-    a file of its own, checked, then renamed into place; any failure only means that the
-    next fresh data folder migrates again.
+    a file of its own, checked, its SHA-256 written beside it, then renamed into place;
+    any failure only means that the next fresh data folder migrates again.
     """
     part = template.with_name(f"{template.name}.{os.getpid()}.part")
+    digest = template.with_name(f"{template.name}.sha256")
     try:
         template.parent.mkdir(parents=True, exist_ok=True)
         with (
@@ -221,12 +239,16 @@ def keep_template(db: Path, template: Path) -> None:
             src.backup(dst)
             dst.execute("PRAGMA journal_mode=DELETE")  # one self-contained file (no -wal)
         if _is_empty_and_migrated(part):
+            digest_part = part.with_name(part.name + ".sha256")
+            digest_part.write_text(_sha256(part) + "\n")
+            os.replace(digest_part, digest)  # a template with another digest is ignored
             os.replace(part, template)
     except (OSError, sqlite3.Error) as err:
         log.debug("no Prefect database template kept at %s: %s", template, err)
     finally:
-        with contextlib.suppress(OSError):
-            part.unlink()
+        for leftover in (part, part.with_name(part.name + ".sha256")):
+            with contextlib.suppress(OSError):
+                leftover.unlink()
 
 
 def drain_prefect_services(timeout_s: float = 10.0) -> None:

@@ -63,10 +63,17 @@ def _repo_root() -> Path:
     return Path.cwd().resolve()
 
 
-def _user_cache() -> Path:
-    """``$XDG_CACHE_HOME``, else ``~/.cache`` (the XDG base-directory default)."""
-    raw = os.environ.get("XDG_CACHE_HOME", "").strip()
-    return Path(raw).expanduser().resolve() if raw else Path.home() / ".cache"
+def _cache_dir(data: Path) -> Path:
+    """``ILCIRL_CACHE_DIR``, else ``$XDG_CACHE_HOME/ilcirl``, else ``~/.cache/ilcirl`` (the
+    XDG base-directory default); ``<data>/cache`` for a user without a home directory."""
+    for name, sub in (("ILCIRL_CACHE_DIR", ""), ("XDG_CACHE_HOME", "ilcirl")):
+        raw = os.environ.get(name, "").strip()
+        if raw:
+            return (Path(raw).expanduser() / sub).resolve()
+    try:
+        return Path.home() / ".cache" / "ilcirl"
+    except (RuntimeError, KeyError):  # no $HOME and no passwd entry
+        return data / "cache"
 
 
 def _path_env(name: str, default: Path) -> Path:
@@ -149,7 +156,7 @@ class Settings:
             experiment=os.environ.get("ILCIRL_EXPERIMENT", "").strip() or "ilcirl",
             store_url=store_url or str(artifact_root),
             store_explicit=bool(store_url or os.environ.get("ILCIRL_ARTIFACT_ROOT", "").strip()),
-            cache_dir=_path_env("ILCIRL_CACHE_DIR", _user_cache() / "ilcirl"),
+            cache_dir=_cache_dir(data),
         )
 
     @property

@@ -14,7 +14,13 @@ from pathlib import Path
 
 import pytest
 
-from tasks.prefect_server import _is_empty_and_migrated, keep_template, seed_database
+from tasks.prefect_server import (
+    _is_empty_and_migrated,
+    _sha256,
+    keep_template,
+    seed_database,
+    sqlite_database,
+)
 from tests.conftest import REPO
 
 
@@ -32,13 +38,20 @@ def _stand_in(path: Path, *, runs: int = 0, wal: bool = False) -> Path:
     return path
 
 
+def _template(path: Path, **kw: int) -> Path:
+    """A stand-in template with its SHA-256 kept beside it, as :func:`keep_template` does."""
+    _stand_in(path, **kw)
+    path.with_name(path.name + ".sha256").write_text(_sha256(path) + "\n")
+    return path
+
+
 def _rows(db: Path) -> list[tuple]:
     with sqlite3.connect(db) as con:
         return con.execute("SELECT name FROM block_type ORDER BY id").fetchall()
 
 
 def test_a_fresh_database_is_a_copy_of_an_intact_template(tmp_path: Path) -> None:
-    template = _stand_in(tmp_path / "template.db")
+    template = _template(tmp_path / "template.db")
     db = tmp_path / "home" / "prefect.db"
     assert seed_database(db, template)
     assert db.read_bytes() == template.read_bytes()
@@ -50,28 +63,57 @@ def test_a_fresh_database_is_a_copy_of_an_intact_template(tmp_path: Path) -> Non
 
 
 def test_a_copy_that_cannot_be_made_leaves_the_migration_to_the_server(tmp_path: Path) -> None:
-    template = _stand_in(tmp_path / "template.db")
+    template = _template(tmp_path / "template.db")
     (tmp_path / "home").write_text("a file where the Prefect home should be")
     assert not seed_database(tmp_path / "home" / "prefect.db", template)
     assert _is_empty_and_migrated(template)  # an intact template is kept
 
 
-@pytest.mark.parametrize("damage", ["truncated", "not sqlite", "has a flow run", "no blocks"])
+@pytest.mark.parametrize(
+    "damage",
+    ["truncated", "not sqlite", "has a flow run", "no blocks", "a value changed", "schema bytes"],
+)
 def test_a_damaged_or_used_template_is_not_copied_and_is_removed(
     tmp_path: Path, damage: str
 ) -> None:
-    template = _stand_in(tmp_path / "template.db", runs=int(damage == "has a flow run"))
+    template = _template(tmp_path / "template.db", runs=int(damage == "has a flow run"))
+    raw = bytearray(template.read_bytes())
     if damage == "truncated":
-        template.write_bytes(template.read_bytes()[:1500])
+        template.write_bytes(raw[:1500])
     elif damage == "not sqlite":
         template.write_bytes(b"x" * 4096)
     elif damage == "no blocks":
         with sqlite3.connect(template) as con:
             con.execute("DELETE FROM block_type")
+    elif damage == "a value changed":  # the file stays a valid database: only the digest sees it
+        i = raw.rindex(b"27d8f4e1a6c9")
+        raw[i : i + 1] = b"3"
+        template.write_bytes(bytes(raw))
+        assert _is_empty_and_migrated(template)
+    elif damage == "schema bytes":  # undecodable text in the schema (sqlite_master)
+        i = raw.index(b"CREATE TABLE block_type")
+        raw[i + 7 : i + 15] = b"\xbe\xef\xbe\xef\xbe\xef\xbe\xef"
+        template.write_bytes(bytes(raw))
     db = tmp_path / "home" / "prefect.db"
-    assert not _is_empty_and_migrated(template)
     assert not seed_database(db, template)
     assert not db.exists() and not template.exists()
+    assert not template.with_name(template.name + ".sha256").exists()
+
+
+def test_only_the_default_database_in_prefects_home_is_seeded(tmp_path: Path) -> None:
+    from prefect.settings import PREFECT_API_DATABASE_CONNECTION_URL, temporary_settings
+
+    default = sqlite_database()
+    assert default is not None and default.name == "prefect.db"
+    other = f"sqlite+aiosqlite:///{tmp_path / 'shared.db'}"
+    with temporary_settings({PREFECT_API_DATABASE_CONNECTION_URL: other}):
+        assert sqlite_database() is None
+
+
+def test_a_template_under_a_folder_with_uri_characters_is_used(tmp_path: Path) -> None:
+    (tmp_path / "a #1 %41 ?x").mkdir()
+    template = _template(tmp_path / "a #1 %41 ?x" / "template.db")
+    assert seed_database(tmp_path / "home" / "prefect.db", template)
 
 
 def test_the_template_is_one_consistent_file_of_the_migrated_database(tmp_path: Path) -> None:
@@ -79,7 +121,9 @@ def test_the_template_is_one_consistent_file_of_the_migrated_database(tmp_path: 
     template = tmp_path / "cache" / "empty.db"
     keep_template(db, template)
     assert _is_empty_and_migrated(template) and _rows(template) == _rows(db)
-    assert sorted(p.name for p in template.parent.iterdir()) == ["empty.db"]  # no -wal
+    # one self-contained file (no -wal) and its digest
+    assert sorted(p.name for p in template.parent.iterdir()) == ["empty.db", "empty.db.sha256"]
+    assert seed_database(tmp_path / "home" / "prefect.db", template)
     # a database that already holds a run is not kept
     used = _stand_in(tmp_path / "used.db", runs=1)
     keep_template(used, tmp_path / "cache2" / "empty.db")
@@ -117,9 +161,27 @@ def test_the_second_fresh_data_folder_starts_on_the_first_ones_migration(tmp_pat
         )
         assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
         outs.append(res.stdout)
-    (template,) = (tmp_path / "cache").iterdir()
+    template = next((tmp_path / "cache").glob("*.db"))
     assert _is_empty_and_migrated(template), template
+    assert template.with_name(template.name + ".sha256").read_text().strip() == _sha256(template)
     assert "a copy of the migrated empty one" not in outs[0]
     assert "a copy of the migrated empty one" in outs[1]
     blocks = [ln for out in outs for ln in out.splitlines() if ln.startswith("block types:")]
     assert len(blocks) == 2 and blocks[0] == blocks[1] and blocks[0] != "block types: 0"
+
+
+def test_the_cache_folder_needs_no_home_directory(monkeypatch: pytest.MonkeyPatch) -> None:
+    import pwd
+
+    from tasks.settings import get_settings
+
+    def no_entry(uid: int) -> None:
+        raise KeyError(uid)
+
+    for name in ("HOME", "XDG_CACHE_HOME", "ILCIRL_CACHE_DIR"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(pwd, "getpwuid", no_entry)
+    s = get_settings()
+    assert s.cache_dir == s.data_dir / "cache"
+    monkeypatch.setenv("XDG_CACHE_HOME", "/somewhere/cache")
+    assert get_settings().cache_dir == Path("/somewhere/cache/ilcirl")
