@@ -258,6 +258,7 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
     cmd = [str(ILCIRL), "run", "--config", str(QUICK)]
     cmd += [arg for o in QUICK_SMALL for arg in ("--set", o)]
     logs = {}
+    env["ILCIRL_CACHE_DIR"] = str(tmp_path / "cache")  # the first run keeps the template
     for workers in ("1", "2"):
         run_env = env | {"ILCIRL_DATA_DIR": str(tmp_path / workers), "ILCIRL_WORKERS": workers}
         res = subprocess.run(cmd, env=run_env, capture_output=True, text=True, timeout=900)
@@ -265,6 +266,7 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
         assert res.returncode == 0, logs[workers][-3000:]
     assert "side by side" not in logs["1"]
     # the second fresh data folder's Prefect database: a copy of the one the first migrated
+    assert "Prefect database: a copy of the migrated empty one" not in logs["1"]
     assert "Prefect database: a copy of the migrated empty one" in logs["2"]
     side = "computing ['baseline', 'compare', 'ilc_study', 'online', 'pretrain'] side by side"
     assert f"{side} in 2 processes" in logs["2"]
