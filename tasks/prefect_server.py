@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import logging
 import os
 import shutil
@@ -157,10 +156,6 @@ def empty_database_template() -> Path:
     return get_settings().cache_dir / f"prefect-{prefect.__version__}-empty.db"
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def _is_empty_and_migrated(db: Path) -> bool:
     """An intact SQLite file at one migration revision, with block types and no flow run."""
     try:
@@ -176,11 +171,18 @@ def _is_empty_and_migrated(db: Path) -> bool:
     return bool(ok and revisions == 1 and blocks > 0 and runs == 0)
 
 
+def _digest_file(path: Path) -> Path:
+    """Where the SHA-256 of ``path`` is kept (``<name>.sha256``)."""
+    return path.with_name(path.name + ".sha256")
+
+
 def _template_intact(template: Path) -> bool:
     """The template's bytes match the SHA-256 kept with it, and it is a migrated database."""
+    from tasks.artifact import sha256_file
+
     try:
-        kept = template.with_name(template.name + ".sha256").read_text().strip()
-        return kept == _sha256(template) and _is_empty_and_migrated(template)
+        kept = _digest_file(template).read_text().strip()
+        return kept == sha256_file(template) and _is_empty_and_migrated(template)
     except (OSError, UnicodeDecodeError):
         return False
 
@@ -189,7 +191,8 @@ def seed_database(db: Path, template: Path) -> bool:
     """Start a database that does not exist yet as a copy of ``template`` (if it is intact).
 
     A fresh SQLite database is otherwise built by Prefect's migrations and block
-    registration when its server first starts (about 13 s here; 4 s on a copy). The
+    registration when its server first starts (14 s here against 6 s on a copy,
+    ``benchmarks/bench_prefect_start.py``). The
     server still checks the copy's migration revision on start and upgrades it if needed.
     A template whose bytes no longer match its SHA-256 is deleted (the next fresh start
     makes a new one); whatever goes wrong, the server migrates a fresh database instead.
@@ -205,7 +208,7 @@ def seed_database(db: Path, template: Path) -> bool:
     try:
         if not _template_intact(template):
             log.info("ignoring the damaged Prefect database template %s", template)
-            for path in (template, template.with_name(template.name + ".sha256")):
+            for path in (template, _digest_file(template)):
                 path.unlink(missing_ok=True)
             return False
         db.parent.mkdir(parents=True, exist_ok=True)
@@ -228,8 +231,9 @@ def keep_template(db: Path, template: Path) -> None:
     a file of its own, checked, its SHA-256 written beside it, then renamed into place;
     any failure only means that the next fresh data folder migrates again.
     """
+    from tasks.artifact import sha256_file
+
     part = template.with_name(f"{template.name}.{os.getpid()}.part")
-    digest = template.with_name(f"{template.name}.sha256")
     try:
         template.parent.mkdir(parents=True, exist_ok=True)
         with (
@@ -239,14 +243,13 @@ def keep_template(db: Path, template: Path) -> None:
             src.backup(dst)
             dst.execute("PRAGMA journal_mode=DELETE")  # one self-contained file (no -wal)
         if _is_empty_and_migrated(part):
-            digest_part = part.with_name(part.name + ".sha256")
-            digest_part.write_text(_sha256(part) + "\n")
-            os.replace(digest_part, digest)  # a template with another digest is ignored
+            _digest_file(part).write_text(sha256_file(part) + "\n")
+            os.replace(_digest_file(part), _digest_file(template))  # another one's: ignored
             os.replace(part, template)
     except (OSError, sqlite3.Error) as err:
         log.debug("no Prefect database template kept at %s: %s", template, err)
     finally:
-        for leftover in (part, part.with_name(part.name + ".sha256")):
+        for leftover in (part, _digest_file(part)):
             with contextlib.suppress(OSError):
                 leftover.unlink()
 
@@ -302,11 +305,11 @@ def prefect_api(
         return
     with _locks.file_lock(get_settings().locks_dir / "prefect-server.lock", "Prefect start"):
         db, template = sqlite_database(), empty_database_template()
-        fresh = db is not None and not db.exists()
-        seeded = fresh and db is not None and seed_database(db, template)
+        fresh = db if db is not None and not db.exists() else None
+        seeded = fresh is not None and seed_database(fresh, template)
         server, url = start_temporary_server(timeout_s, while_starting)
-        if fresh and not seeded and db is not None:
-            keep_template(db, template)
+        if fresh is not None and not seeded:
+            keep_template(fresh, template)
     os.environ["PREFECT_API_URL"] = url
     try:
         with temporary_settings({PREFECT_API_URL: url}):

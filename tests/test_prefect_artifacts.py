@@ -279,9 +279,7 @@ def test_serve_stops_promptly_on_a_signal(
                 )
                 client.create_flow_run_from_deployment(dep.id)
             wait_for("Beginning flow run")
-            while "not in store, computing" not in log.read_text():
-                assert time.monotonic() < end and serve.poll() is None
-                time.sleep(0.2)
+            wait_for("not in store, computing")
         kids = _descendants(serve.pid)
         assert bool(kids) == with_run, kids
         t0 = time.monotonic()

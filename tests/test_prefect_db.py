@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
+from tasks.artifact import sha256_file
 from tasks.prefect_server import (
     _is_empty_and_migrated,
-    _sha256,
     keep_template,
     seed_database,
     sqlite_database,
@@ -41,7 +41,7 @@ def _stand_in(path: Path, *, runs: int = 0, wal: bool = False) -> Path:
 def _template(path: Path, **kw: int) -> Path:
     """A stand-in template with its SHA-256 kept beside it, as :func:`keep_template` does."""
     _stand_in(path, **kw)
-    path.with_name(path.name + ".sha256").write_text(_sha256(path) + "\n")
+    path.with_name(path.name + ".sha256").write_text(sha256_file(path) + "\n")
     return path
 
 
@@ -163,7 +163,8 @@ def test_the_second_fresh_data_folder_starts_on_the_first_ones_migration(tmp_pat
         outs.append(res.stdout)
     template = next((tmp_path / "cache").glob("*.db"))
     assert _is_empty_and_migrated(template), template
-    assert template.with_name(template.name + ".sha256").read_text().strip() == _sha256(template)
+    kept = template.with_name(template.name + ".sha256").read_text().strip()
+    assert kept == sha256_file(template)
     assert "a copy of the migrated empty one" not in outs[0]
     assert "a copy of the migrated empty one" in outs[1]
     blocks = [ln for out in outs for ln in out.splitlines() if ln.startswith("block types:")]
