@@ -23,6 +23,7 @@ from tasks.prefect_artifacts import (
     artifact_key,
     publish_stage_artifacts,
 )
+from tasks.prefect_server import without_alive_tag
 from tasks.settings import Services, get_settings
 from tasks.store import ArtifactStore, Manifest
 from tasks.store_url import open_store
@@ -83,7 +84,13 @@ class LazyTask:
         return self._task
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
-        return self.task(*args, **kwargs)
+        with without_alive_tag():
+            return self.task(*args, **kwargs)
+
+    def submit(self, *args: Any, **kwargs: Any) -> Any:
+        """``Task.submit``, the task run without the flow run's liveness tag."""
+        with without_alive_tag():
+            return self.task.submit(*args, **kwargs)
 
     def __getattr__(self, name: str) -> Any:
         if name.startswith("__") or name in ("spec", "_task"):

@@ -417,6 +417,27 @@ def alive_tag() -> str:
     return ALIVE_TAG_PREFIX + _locks.process_alive(get_settings().locks_dir).name
 
 
+@contextlib.contextmanager
+def without_alive_tag() -> Iterator[None]:
+    """Inside: task runs created here do not inherit the liveness tag of the flow run.
+
+    Only flow runs need it (:func:`reap_dead_flow_runs` finds a killed run's task runs
+    through their flow run), and Prefect asks the server for tag concurrency slots
+    before every task run that carries a tag: one more API round trip per task, and one
+    that waits behind the server's other writes. Every other tag is kept, so a tag
+    concurrency limit a user sets still applies to the stage tasks.
+    """
+    from prefect.context import TagsContext
+
+    tags = TagsContext.get().current_tags
+    kept = {t for t in tags if not t.startswith(ALIVE_TAG_PREFIX)}
+    if kept == tags:
+        yield
+        return
+    with TagsContext(current_tags=kept):
+        yield
+
+
 def reap_dead_flow_runs() -> list[str]:
     """Mark ``Crashed`` the flow runs (and their task runs) whose process is gone.
 

@@ -278,3 +278,47 @@ def test_fluent_uri_restores_mlflow_state_and_environment(
     assert fluent._active_experiment_id is None
     assert get_settings().mlflow_tracking_uri == before
     assert list(tmp_path.iterdir()) == []
+
+
+def _tiny(cfg: ExperimentConfig, upstream: object, progress: object) -> StageOutput:
+    return StageOutput(tables={"t": pd.DataFrame({"x": [1.0]})})
+
+
+TINY = StageSpec(name="tiny", version=1, reads=("rto",), compute=_tiny)
+
+
+@pytest.mark.flow
+def test_stage_task_runs_carry_the_flow_runs_tags_but_its_liveness_tag(
+    prefect_harness: None, cfg: ExperimentConfig, store: ArtifactStore
+) -> None:
+    """The liveness tag marks flow runs only: a tagged task run costs an API round trip
+    for tag concurrency slots. A user's own tag still reaches the task runs."""
+    import prefect
+    from prefect import flow, get_client
+    from prefect.client.schemas.filters import TaskRunFilter, TaskRunFilterFlowRunId
+
+    from tasks._prefect import stage_task
+    from tasks.prefect_server import ALIVE_TAG_PREFIX
+
+    tiny = stage_task(TINY)
+
+    @flow
+    def one_call_one_submit() -> str:
+        from prefect.runtime import flow_run
+
+        tiny(cfg)
+        tiny.submit(cfg, refresh=True).result()
+        return str(flow_run.id)
+
+    alive = ALIVE_TAG_PREFIX + "test"
+    with prefect.tags(alive, "user-tag"):
+        flow_run_id = one_call_one_submit()
+    with get_client(sync_client=True) as client:
+        parent = client.read_flow_run(flow_run_id)
+        runs = client.read_task_runs(
+            task_run_filter=TaskRunFilter(flow_run_id=TaskRunFilterFlowRunId(any_=[parent.id]))
+        )
+    assert {alive, "user-tag"} <= set(parent.tags)
+    assert len(runs) == 2
+    for run in runs:
+        assert run.tags == ["user-tag"], run.name
