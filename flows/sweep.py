@@ -19,6 +19,7 @@ the summary once everything is done. The analysis itself is :mod:`flows.sweep_su
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -41,6 +42,8 @@ from tasks.tracking import Tracker
 if TYPE_CHECKING:
     from prefect_dask import DaskTaskRunner
 
+    from ilcirl_core.config import ExperimentConfig
+
 __all__ = [
     "Branch",
     "SweepError",
@@ -51,6 +54,8 @@ __all__ = [
     "sweep_flow",
     "sweep_key",
 ]
+
+log = logging.getLogger("ilcirl.sweep")
 
 #: stages computed once for the whole sweep (they read neither seed nor scenario fields)
 SHARED = ("rto", "ltv")
@@ -76,28 +81,59 @@ def _local_cluster_kwargs(workers: int) -> dict[str, Any]:
 
 
 def start_local_cluster(workers: int) -> Any:
-    """A local Dask cluster of ``workers`` single-thread processes, the first of which has
-    imported what the stage tasks import (:func:`flows.sweep_workers.warm_worker`); the
-    others do it later, in the background (:func:`warm_other_workers`)."""
-    from distributed import Client, LocalCluster
+    """A local Dask cluster of ``workers`` single-thread processes. What they do before
+    their first stage task: :class:`SharedAhead` and :func:`warm_other_workers`."""
+    from distributed import LocalCluster
 
-    from flows.sweep_workers import warm_worker
+    return LocalCluster(**_local_cluster_kwargs(workers))
 
-    cluster = LocalCluster(**_local_cluster_kwargs(workers))
-    with Client(cluster) as client:
-        first = next(iter(client.scheduler_info()["workers"]))
-        client.run(warm_worker, workers=[first])
-    return cluster
+
+class SharedAhead:
+    """The shared stages computed on a local cluster's first worker while the Prefect
+    server boots (:func:`flows.sweep_workers.compute_shared`), before the flow starts.
+
+    The flow's own tasks of these stages then read them from the store; what this did is
+    logged and written to the sweep's ``sweep.json`` (``shared_ahead``). A failure here is
+    only logged: the flow's tasks compute the stages again and report the error as a
+    failed task.
+    """
+
+    def __init__(self, cluster: Any, cfg: ExperimentConfig, store_url: str) -> None:
+        from distributed import Client
+
+        from flows.sweep_workers import compute_shared
+
+        self.client = Client(cluster)
+        first = next(iter(self.client.scheduler_info()["workers"]))
+        self.future = self.client.submit(
+            compute_shared, cfg, store_url, SHARED, workers=[first], pure=False
+        )
+
+    def result(self) -> list[dict[str, Any]]:
+        """Wait for the stages; ``[]`` (and a warning) if computing them failed."""
+        try:
+            done = self.future.result()
+        except Exception as err:
+            log.warning("the shared stages failed ahead of the flow (%s); it computes them", err)
+            return []
+        what = ", ".join(f"{d['stage']} {d['source']} ({d['seconds']:.1f} s)" for d in done)
+        log.info("shared stages, on a worker while the Prefect server started: %s", what)
+        return done
+
+    def close(self) -> None:
+        """Let go of the computation (cancelled if still running) and its client."""
+        self.client.close()
 
 
 def warm_other_workers(cluster: Any) -> None:
     """Have every worker of ``cluster`` run :func:`flows.sweep_workers.warm_worker` in a
     background thread.
 
-    Called once the Prefect server is up: while it boots, the server and the first worker's
-    imports fill both cores; afterwards the shared stages keep one worker busy and the
-    others import on the core that would wait (a task arriving meanwhile waits for the
-    modules it needs, Python's import locks see to that).
+    Called once the Prefect server is up: while it boots, the server and the first
+    worker's shared stages (:class:`SharedAhead`, which import only what they need) fill
+    both cores; afterwards the workers import torch, SB3 and Prefect's task engine on the
+    core the server no longer needs (a task arriving meanwhile waits for the modules it
+    needs, Python's import locks see to that).
     """
     from distributed import Client
 
@@ -132,27 +168,31 @@ def run_sweep(
     track: bool = True,
 ) -> dict[str, Any]:
     """Validate the grid, then run :func:`sweep_flow` on a Dask task runner: the existing
-    scheduler at ``address``, or a local cluster of ``workers`` processes started (and
-    warmed up) while the temporary Prefect server boots.
+    scheduler at ``address``, or a local cluster of ``workers`` processes started while
+    the temporary Prefect server boots, the first of which computes the shared stages
+    meanwhile (:class:`SharedAhead`).
 
     Returns the flow's result: the output folder, the sweep key, the MLflow run id and the
     wall time.
     """
-    branch_configs(config_path, scenarios, seeds, overrides)  # fail fast
+    branches = branch_configs(config_path, scenarios, seeds, overrides)  # fail fast
     if address:
         check_remote(address, track)
     if track:  # an unreachable tracking server fails here, before any compute
         Tracker().check()
     local: list[Any] = []
+    ahead: list[SharedAhead] = []
 
     def while_prefect_starts() -> None:  # the cluster starts while the server boots
         if not address:
             local.append(start_local_cluster(workers))
+            ahead.append(SharedAhead(local[0], branches[0].cfg, get_settings().store_url))
 
     with prefect_api(while_starting=while_prefect_starts):
         try:
             for cluster in local:
                 warm_other_workers(cluster)
+            done = [d for a in ahead for d in a.result()]
             scheduler = address or local[0].scheduler_address
             runner = make_task_runner(scheduler, workers)
             return sweep_flow.with_options(task_runner=runner)(
@@ -161,8 +201,11 @@ def run_sweep(
                 seeds=[int(s) for s in seeds],
                 overrides=list(overrides),
                 track=track,
+                shared_ahead=done,
             )
         finally:  # while the API is up: workers deliver their last logs and exit at once
+            for a in ahead:
+                a.close()
             for cluster in local:
                 cluster.close()
 
@@ -237,8 +280,12 @@ def sweep_flow(
     seeds: list[int],
     overrides: list[str] | None = None,
     track: bool = True,
+    shared_ahead: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Run every (scenario, seed) branch of the pipeline and summarize over seeds.
+
+    ``shared_ahead`` records what :class:`SharedAhead` did before the flow started (the
+    shared stages' keys, sources and seconds); it goes to ``sweep.json``.
 
     Writes ``data/sweeps/<key>/summary.parquet`` (median, IQR, min, max per scenario,
     method, metric, window), ``per_seed.parquet``, ``summary.md`` and ``figures/*.png``;
@@ -279,6 +326,7 @@ def sweep_flow(
         "overrides": list(overrides or []),
         "wall_s": round(wall, 1),
         "states": states,
+        "shared_ahead": list(shared_ahead or []),
     }
     (out / "sweep.json").write_text(json.dumps(facts, indent=2))
     run_id = None

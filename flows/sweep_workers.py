@@ -9,6 +9,11 @@ loop for a second.
 from __future__ import annotations
 
 import threading
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from ilcirl_core.config import ExperimentConfig
+    from tasks.store import Manifest
 
 
 def warm_worker() -> int:
@@ -28,3 +33,30 @@ def warm_worker() -> int:
 async def warm_in_background() -> None:  # a coroutine: client.run need not wait for it
     """Start :func:`warm_worker` in a background thread of this worker and return."""
     threading.Thread(target=warm_worker, name="ilcirl-warm-imports", daemon=True).start()
+
+
+def compute_shared(
+    cfg: ExperimentConfig, store_url: str, names: tuple[str, ...]
+) -> list[dict[str, object]]:
+    """Find or compute the stages ``names`` (in order, each after its upstream) for
+    ``cfg`` in the store at ``store_url``, outside Prefect (no API needed yet).
+
+    Returns one ``{"stage", "key", "source", "seconds"}`` per stage. The sweep runs it on
+    its first worker while the Prefect server boots; the flow's tasks of these stages then
+    find them in the store (the store's per-key lock makes a task that arrives earlier
+    wait for this computation instead of repeating it).
+    """
+    from flows.registry import load_stages
+    from tasks._run import run_stage
+    from tasks.store_url import open_store
+
+    store = open_store(store_url)
+    manifests: dict[str, Manifest] = {}
+    done: list[dict[str, object]] = []
+    for stage in load_stages(names):
+        spec = stage.spec
+        run = run_stage(spec, cfg, {u: manifests[u] for u in spec.upstream}, store=store)
+        manifests[spec.name] = run.manifest
+        key = str(run.manifest["key"])
+        done.append({"stage": spec.name, "key": key, "source": run.source, "seconds": run.seconds})
+    return done

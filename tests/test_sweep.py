@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +60,24 @@ def test_summary_statistics_are_over_seeds():
     )
 
 
+def test_shared_stages_failing_ahead_of_the_flow_are_only_logged(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The flow's own tasks compute them again (and fail in Prefect if they fail)."""
+    from distributed import LocalCluster
+
+    from flows.sweep import SharedAhead
+
+    (tmp_path / "file").write_text("not a folder")
+    cfg = branch_configs(str(QUICK), ["paper"], [0])[0].cfg
+    with LocalCluster(n_workers=1, processes=False, dashboard_address=None) as cluster:
+        ahead = SharedAhead(cluster, cfg, str(tmp_path / "file" / "artifacts"))
+        with caplog.at_level(logging.WARNING, logger="ilcirl.sweep"):
+            assert ahead.result() == []
+        ahead.close()
+    assert "the shared stages failed ahead of the flow" in caplog.text
+
+
 @pytest.mark.slow
 @pytest.mark.flow
 def test_sweep_on_two_dask_workers(
@@ -71,8 +91,22 @@ def test_sweep_on_two_dask_workers(
     out = Path(res["output"])
     summary = pd.read_parquet(out / "summary.parquet")
     store = default_store()
-    # the shared stages were computed once for the four branches
+    # the shared stages were computed once for the four branches, on a worker before the
+    # flow started; the flow's tasks of them read them from the store
     assert len(store.keys("rto")) == 1 and len(store.keys("ltv")) == 1
+    facts = json.loads((out / "sweep.json").read_text())
+    assert [(d["stage"], d["source"]) for d in facts["shared_ahead"]] == [
+        ("rto", "computed"),
+        ("ltv", "computed"),
+    ]
+    assert {d["key"] for d in facts["shared_ahead"]} == {
+        store.keys("rto")[0],
+        store.keys("ltv")[0],
+    }
+    for states in facts["states"].values():
+        assert (states["rto"], states["ltv"], states["online"]) == ("FromStore",) * 2 + (
+            "Computed",
+        )
     assert len(store.keys("compare")) == 4
     # the summary agrees with the per-run artifacts it was built from
     stages = load_stages()
