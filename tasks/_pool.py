@@ -38,6 +38,11 @@ if TYPE_CHECKING:
 #: same moment (their upstream finished) are started in the order of their priorities
 _SETTLE_S = 0.1
 
+#: how long a worker given back by a stage is kept from the less urgent stages that were
+#: already waiting, for the stages its result lets start (they ask a moment later, once the
+#: artifact is stored and Prefect has resolved their upstream)
+_HANDOFF_S = 1.5
+
 #: the progress queue of a worker process (set by :func:`_start_worker`)
 _WORKER_QUEUE: Any = None
 
@@ -95,6 +100,61 @@ def _compute_in_worker(
     return output, figures, seconds
 
 
+class Turns:
+    """Who gets the next free worker of ``workers``: of the stages waiting, the one with
+    the highest priority (the longest work still ahead of it, :func:`critical_paths`).
+
+    Two rules keep a greedy choice from delaying the critical path: stages that ask at the
+    same moment are compared before either starts (``settle_s``), and a worker given back
+    by a stage goes to the stages that ask after it was given back (those its result lets
+    start) before it goes, after ``handoff_s``, to a less urgent stage that was waiting
+    already. Without the second rule, a short stage waiting since the start took the
+    worker ``pretrain`` gave back, and ``online`` waited for it.
+    """
+
+    def __init__(
+        self, workers: int, settle_s: float = _SETTLE_S, handoff_s: float = _HANDOFF_S
+    ) -> None:
+        self.settle_s, self.handoff_s = settle_s, handoff_s
+        self._free = int(workers)
+        self._waiting: list[tuple[float, int]] = []
+        self._asked: dict[int, float] = {}
+        self._cond = threading.Condition()
+        self._arrived = 0.0
+        #: (priority, time) of the stage that last gave a worker back
+        self._given_back = (float("-inf"), float("-inf"))
+        self._ids = itertools.count()
+
+    def _my_turn(self, entry: tuple[float, int]) -> bool:
+        now = time.monotonic()
+        if now - self._arrived < self.settle_s or self._free <= 0 or self._waiting[0] != entry:
+            return False
+        priority, at = self._given_back
+        held = self._asked[entry[1]] < at and now - at < self.handoff_s
+        return not (held and -entry[0] < priority)
+
+    @contextlib.contextmanager
+    def take(self, priority: float) -> Iterator[None]:
+        """Hold a worker for the block, once it is this stage's turn."""
+        entry = (-priority, next(self._ids))
+        with self._cond:
+            heapq.heappush(self._waiting, entry)
+            self._arrived = self._asked[entry[1]] = time.monotonic()
+            while not self._my_turn(entry):
+                self._cond.wait(timeout=self.settle_s / 2)
+            heapq.heappop(self._waiting)
+            del self._asked[entry[1]]
+            self._free -= 1
+            self._cond.notify_all()
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._free += 1
+                self._given_back = (priority, time.monotonic())
+                self._cond.notify_all()
+
+
 class StagePool:
     """``workers`` spawned processes computing stages; progress relayed to the caller.
 
@@ -117,10 +177,7 @@ class StagePool:
         self._jobs: dict[int, queue.SimpleQueue[tuple[int, int]]] = {}
         #: stage -> priority; among stages waiting for a worker, the highest goes first
         self.priorities: dict[str, float] = {}
-        self._free = self.workers
-        self._waiting: list[tuple[float, int]] = []
-        self._turn = threading.Condition()
-        self._arrived = 0.0
+        self._turns = Turns(self.workers)
         self._ids = itertools.count()
         self._lock = threading.Lock()
         self._closed = threading.Event()
@@ -167,7 +224,7 @@ class StagePool:
         with self._lock:
             self._jobs[job] = inbox
         try:
-            with self._worker(self.priorities.get(name, 0.0), job):
+            with self._turns.take(self.priorities.get(name, 0.0)):
                 fut: Future[Any] = self._pool.submit(
                     _compute_in_worker, job, name, cfg, _plain(tables), _plain(blobs)
                 )
@@ -183,31 +240,6 @@ class StagePool:
         finally:
             with self._lock:
                 self._jobs.pop(job, None)
-
-    @contextlib.contextmanager
-    def _worker(self, priority: float, job: int) -> Iterator[None]:
-        """Wait for a free worker; when several stages wait, the highest priority (the
-        longest work still ahead of it, :func:`critical_paths`) gets it first."""
-        entry = (-priority, job)
-        with self._turn:
-            heapq.heappush(self._waiting, entry)
-            self._arrived = time.monotonic()
-
-            def my_turn() -> bool:  # stages that become ready together are sorted first
-                settled = time.monotonic() - self._arrived >= _SETTLE_S
-                return settled and self._free > 0 and self._waiting[0] == entry
-
-            while not my_turn():
-                self._turn.wait(timeout=_SETTLE_S / 2)
-            heapq.heappop(self._waiting)
-            self._free -= 1
-            self._turn.notify_all()
-        try:
-            yield
-        finally:
-            with self._turn:
-                self._free += 1
-                self._turn.notify_all()
 
     def defer(self, fn: Callable[[], object], what: str) -> None:
         """Run ``fn`` in the logging thread; :meth:`finish_logging` waits for it."""
