@@ -220,6 +220,8 @@ class StagePool:
         here.
         """
         job = next(self._ids)
+        if job == 0:  # the flow's process waits from now on: a good time to import
+            self.defer(_warm_logging_imports, "importing what the stage logging needs")
         inbox: queue.SimpleQueue[tuple[int, int]] = queue.SimpleQueue()
         with self._lock:
             self._jobs[job] = inbox
@@ -272,7 +274,10 @@ class StagePool:
     def close(self, abort: bool = False) -> None:
         """Stop the workers once their computations ended and the deferred logging calls
         are done; with ``abort`` (the run is failing or interrupted), stop them at once:
-        a stage still computing is killed, its result would be thrown away anyway."""
+        a stage still computing is killed, its result would be thrown away anyway. Idle
+        workers are ended with SIGTERM rather than asked to exit: they hold nothing (the
+        flow's process stores every result), and their interpreter's teardown took 1.3 s
+        at the end of every run."""
         self._closed.set()
         if abort:
             procs = list(getattr(self._pool, "_processes", {}).values())
@@ -282,10 +287,21 @@ class StagePool:
             for proc in procs:  # reaped here, not left as zombies for whoever inherits them
                 with contextlib.suppress(Exception):
                     proc.join(timeout=1.0)
+        elif not self._jobs:  # every computation returned: idle workers need no teardown
+            for proc in list(getattr(self._pool, "_processes", {}).values()):
+                with contextlib.suppress(Exception):
+                    proc.terminate()  # SIGTERM: gone at once, not after unloading torch
         self._pool.shutdown(wait=not abort, cancel_futures=True)
         self._logging.shutdown(wait=True)
         self._relay.join(timeout=1.0)
         self._progress.close()
+
+
+def _warm_logging_imports() -> None:
+    """Import, in the logging thread, what the MLflow logging of a stage imports on first
+    use (the deployable controller's torch code for ``online``), so that it is not done
+    after the last stage."""
+    import tasks.controller_model  # noqa: F401
 
 
 def _plain(mapping: Mapping[str, Any]) -> dict[str, Any]:
