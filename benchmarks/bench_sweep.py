@@ -8,8 +8,12 @@ The default grid is the quick config with fewer episodes (``SMALL``: each stage 
 about a second, so the fixed costs of a sweep weigh most); ``--grid quick`` runs the quick
 config as it is.
 
-Run: ``.venv/bin/python benchmarks/bench_sweep.py [--grid small|quick] [--seeds 0 1]
-[--scenarios paper stationary]``
+The host's speed drifts by ±20 % from one run to the next, so ``--repeat N`` runs N pairs
+(alternating which run of a pair goes first) and prints both the ratio of the medians and
+the median of the pairs' ratios.
+
+Run: ``.venv/bin/python benchmarks/bench_sweep.py [--grid small|quick] [--repeat N]
+[--seeds 0 1] [--scenarios paper stationary]``
 """
 
 from __future__ import annotations
@@ -63,22 +67,27 @@ def main() -> None:
     ap.add_argument("--scenarios", nargs="+", default=["paper", "stationary"])
     ap.add_argument("--grid", choices=sorted(GRIDS), default="small")
     ap.add_argument(
-        "--repeat", type=int, default=1, help="pairs of runs (1 worker, then 2), medians printed"
+        "--repeat",
+        type=int,
+        default=1,
+        help="pairs of runs (1 worker and 2; every other pair starts with 2), medians printed",
     )
     args = ap.parse_args()
     print(f"data folder: {prepare_data_folder()}")
     runs: dict[int, list[float]] = {1: [], 2: []}
     for i in range(args.repeat):
-        for workers in (1, 2):
+        for workers in (1, 2) if i % 2 == 0 else (2, 1):  # a drifting host hits both alike
             runs[workers].append(timed_sweep(workers, args.seeds, args.scenarios, GRIDS[args.grid]))
-        print(f"pair {i + 1}: {runs[1][-1]:.1f} s / {runs[2][-1]:.1f} s", flush=True)
+        t1, t2 = runs[1][-1], runs[2][-1]
+        print(f"pair {i + 1}: {t1:.1f} s / {t2:.1f} s = {t1 / t2:.2f}x", flush=True)
     t1, t2 = (statistics.median(runs[w]) for w in (1, 2))
+    pairs = statistics.median(a / b for a, b in zip(runs[1], runs[2], strict=True))
     n = len(args.seeds) * len(args.scenarios)
     print(f"grid {args.grid!r} {GRIDS[args.grid]}: {len(args.scenarios)} scenarios x ", end="")
     print(f"{len(args.seeds)} seeds = {n} branches, median of {args.repeat}")
     print(f"1 worker : {t1:7.1f} s")
     print(f"2 workers: {t2:7.1f} s")
-    print(f"speed-up : {t1 / t2:7.2f}x")
+    print(f"speed-up : {t1 / t2:7.2f}x (medians); {pairs:.2f}x (median of the pairs' ratios)")
 
 
 if __name__ == "__main__":

@@ -103,7 +103,9 @@ def test_a_damaged_or_used_template_is_not_copied_and_is_removed(
 def test_only_the_default_database_in_prefects_home_is_seeded(tmp_path: Path) -> None:
     from prefect.settings import PREFECT_API_DATABASE_CONNECTION_URL, temporary_settings
 
-    default = sqlite_database()
+    # Prefect's default database, even after a test of this process set another one
+    with temporary_settings(restore_defaults={PREFECT_API_DATABASE_CONNECTION_URL}):
+        default = sqlite_database()
     assert default is not None and default.name == "prefect.db"
     other = f"sqlite+aiosqlite:///{tmp_path / 'shared.db'}"
     with temporary_settings({PREFECT_API_DATABASE_CONNECTION_URL: other}):
