@@ -18,10 +18,11 @@ the summary once everything is done. The analysis itself is :mod:`flows.sweep_su
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -116,12 +117,16 @@ class SharedAhead:
         except Exception as err:
             log.warning("the shared stages failed ahead of the flow (%s); it computes them", err)
             return []
+        finally:  # no idle client of ours is connected while the flow runs and the cluster closes
+            self.close()
         what = ", ".join(f"{d['stage']} {d['source']} ({d['seconds']:.1f} s)" for d in done)
         log.info("shared stages, on a worker while the Prefect server started: %s", what)
         return done
 
     def close(self) -> None:
-        """Let go of the computation (cancelled if still running) and its client."""
+        """Let go of the computation (cancelled if still running) and its client; closing
+        again does nothing."""
+        self.future.release()
         self.client.close()
 
 
@@ -141,6 +146,20 @@ def warm_other_workers(cluster: Any) -> None:
 
     with Client(cluster) as client:
         client.run(warm_in_background, wait=False)
+
+
+@contextlib.contextmanager
+def closed_comms_quiet() -> Iterator[None]:
+    """Keep Dask's "Batched Comm Closed" notes (INFO, with a traceback) of this process's
+    clients off the terminal while a sweep runs: a client whose scheduler closes at the
+    end of a sweep may note so, and nothing is wrong then. Warnings and errors still show."""
+    batched = logging.getLogger("distributed.batched")
+    old = batched.level
+    batched.setLevel(max(old, logging.WARNING))
+    try:
+        yield
+    finally:
+        batched.setLevel(old)
 
 
 def check_remote(address: str, track: bool = True) -> None:
@@ -188,7 +207,7 @@ def run_sweep(
             local.append(start_local_cluster(workers))
             ahead.append(SharedAhead(local[0], branches[0].cfg, get_settings().store_url))
 
-    with prefect_api(while_starting=while_prefect_starts):
+    with closed_comms_quiet(), prefect_api(while_starting=while_prefect_starts):
         try:
             for cluster in local:
                 warm_other_workers(cluster)

@@ -108,7 +108,9 @@ def check_sqlite(db: Path) -> None:
     """Fail if the SQLite file ``db`` exists but is damaged (``PRAGMA quick_check``).
 
     Takes milliseconds for a study's store. A damaged store would otherwise take every
-    later run's writes into a malformed file.
+    later run's writes into a malformed file. The connection may write: a process killed
+    inside a transaction leaves a hot journal, which SQLite rolls back when the next
+    writer opens the file (a read-only connection cannot, and fails as if damaged).
 
     Raises
     ------
@@ -118,7 +120,7 @@ def check_sqlite(db: Path) -> None:
     if not db.is_file() or db.stat().st_size == 0:
         return
     try:
-        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30) as conn:
+        with sqlite3.connect(f"file:{db}?mode=rw", uri=True, timeout=30) as conn:
             rows = conn.execute("PRAGMA quick_check").fetchall()
         problem = "; ".join(str(r[0]) for r in rows[:3]) if rows != [("ok",)] else ""
         problem = " ".join(problem.split())

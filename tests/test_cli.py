@@ -244,6 +244,37 @@ def test_a_damaged_tracking_store_stops_the_run_and_spares_the_artifacts(
     assert store.lookup("rto", key).manifest == manifest
 
 
+def test_a_store_killed_inside_a_transaction_is_rolled_back_not_called_damaged(
+    tmp_path: Path,
+) -> None:
+    """kill -9 inside a write leaves a hot journal; the check rolls it back (what SQLite
+    does for the next writer) instead of failing on it as a read-only connection does."""
+    import sqlite3
+
+    from tasks.tracking import check_sqlite
+
+    db = tmp_path / "mlflow.db"
+    writer = (
+        "import os, sqlite3, sys\n"
+        "c = sqlite3.connect(sys.argv[1], isolation_level=None)\n"
+        "c.execute('create table t(x)')\n"
+        "c.execute('insert into t values (1)')\n"
+        "c.execute('begin')\n"
+        "for i in range(300): c.execute('insert into t values (randomblob(10000))')\n"
+        "c.execute('update t set x = 2')\n"
+        "os.kill(os.getpid(), 9)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", writer, str(db)])
+    assert proc.returncode == -9
+    assert db.with_name("mlflow.db-journal").stat().st_size > 0  # the hot journal
+    with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as ro:  # what the check did before
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            ro.execute("PRAGMA quick_check").fetchall()
+    check_sqlite(db)
+    with sqlite3.connect(db) as conn:
+        assert conn.execute("SELECT x FROM t").fetchall() == [(1,)]
+
+
 def test_status_estimates_the_stages_to_compute(
     data_dir: Path, capsys: pytest.CaptureFixture
 ) -> None:

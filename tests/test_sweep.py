@@ -26,6 +26,27 @@ def test_bad_grid_fails_before_any_compute():
         branch_configs(str(QUICK), ["paper"], [])
 
 
+def test_closed_comm_notes_are_kept_off_only_while_a_sweep_runs(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from flows.sweep import closed_comms_quiet
+
+    batched = logging.getLogger("distributed.batched")
+    before = batched.level
+    caplog.set_level(logging.INFO)
+    with closed_comms_quiet():
+        batched.info("Batched Comm Closed")
+        batched.warning("a real problem")
+        logging.getLogger("distributed.worker").info("other notes still show")
+    batched.info("after the sweep")
+    assert batched.level == before
+    assert [r.getMessage() for r in caplog.records] == [
+        "a real problem",
+        "other notes still show",
+        "after the sweep",
+    ]
+
+
 def test_branches_differ_only_where_the_scenario_says():
     b = {
         (x.scenario, x.seed): x.cfg
