@@ -35,7 +35,7 @@ from flows.sweep_grid import Branch, SweepError, branch_configs, scenarios_of, s
 from flows.sweep_summary import branch_rows, episode_figures, summarize, summary_markdown
 from tasks._prefect import source_of
 from tasks._stage import default_store
-from tasks.prefect_server import drain_prefect_services, prefect_api
+from tasks.prefect_server import drain_prefect_services_async, prefect_api
 from tasks.settings import Services, get_settings
 from tasks.store import Manifest
 from tasks.tracking import Tracker
@@ -276,7 +276,7 @@ def _drain_dask_workers() -> None:
 
         ctx = FlowRunContext.get()
         if ctx is not None:  # prefect-dask's client is not Dask's default one
-            ctx.task_runner.client.run(drain_prefect_services)
+            ctx.task_runner.client.run(drain_prefect_services_async)
     except Exception as err:  # nothing to drain, or the cluster is already closing
         get_run_logger().debug("Dask workers not drained: %s", err)
 

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import contextlib
+import inspect
 import logging
 import os
 import shutil
@@ -254,19 +255,35 @@ def keep_template(db: Path, template: Path) -> None:
                 leftover.unlink()
 
 
-def drain_prefect_services(timeout_s: float = 10.0) -> None:
-    """Deliver the logs and events this process still holds for the Prefect API.
-
-    Called before a temporary server stops (and on Dask workers through
-    ``client.run``): otherwise they are retried against a server that is gone, for a
-    minute, at interpreter exit.
-    """
+def _prefect_services() -> tuple[Any, ...]:
+    """Prefect's services that queue work for its API: logs and events."""
     from prefect.events.worker import EventsWorker
     from prefect.logging.handlers import APILogWorker
 
-    for service in (APILogWorker, EventsWorker):
+    return (APILogWorker, EventsWorker)
+
+
+def drain_prefect_services(timeout_s: float = 10.0) -> None:
+    """Deliver the logs and events this process still holds for the Prefect API.
+
+    Called before a temporary server stops: otherwise they are retried against a server
+    that is gone, for a minute, at interpreter exit. From a running event loop (a Dask
+    worker's, through ``client.run``) use :func:`drain_prefect_services_async`.
+    """
+    for service in _prefect_services():
         with contextlib.suppress(Exception):
             service.drain_all(timeout=timeout_s)
+
+
+async def drain_prefect_services_async(timeout_s: float = 10.0) -> None:
+    """:func:`drain_prefect_services` from a running event loop, where Prefect's drain
+    returns an awaitable instead of waiting (left unawaited, nothing waits for the
+    delivery and Python warns that the coroutine was never awaited)."""
+    for service in _prefect_services():
+        with contextlib.suppress(Exception):
+            pending = service.drain_all(timeout=timeout_s)
+            if inspect.isawaitable(pending):
+                await pending
 
 
 @contextlib.contextmanager

@@ -218,6 +218,7 @@ def test_the_command_exits_promptly_after_its_summary(tmp_path: Path, command: l
     assert t_end - t_summary < 10, f"exited {t_end - t_summary:.1f} s after its summary"
     assert "Error logging to API" not in out
     assert "Traceback" not in out
+    assert "never awaited" not in out  # the workers' drain of their logs was awaited
 
 
 def _eval_rows(episode: int, agent_mse: float, agent_cost: float) -> list[dict]:
