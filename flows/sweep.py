@@ -149,17 +149,22 @@ def warm_other_workers(cluster: Any) -> None:
 
 
 @contextlib.contextmanager
-def closed_comms_quiet() -> Iterator[None]:
-    """Keep Dask's "Batched Comm Closed" notes (INFO, with a traceback) of this process's
-    clients off the terminal while a sweep runs: a client whose scheduler closes at the
-    end of a sweep may note so, and nothing is wrong then. Warnings and errors still show."""
-    batched = logging.getLogger("distributed.batched")
-    old = batched.level
-    batched.setLevel(max(old, logging.WARNING))
+def dask_notes_quiet() -> Iterator[None]:
+    """Keep Dask's INFO notes off the terminal while a sweep runs: the scheduler's and the
+    nannies' of the local cluster (which run in this process: every worker that
+    registers, every client that connects, every comm that closes) and a client's
+    "Batched Comm Closed", with its traceback, when its scheduler closes at the end. This
+    is what Dask's ``LocalCluster`` means to do (``silence_logs=WARNING``) but does only
+    while it starts. Warnings and errors still show."""
+    import distributed  # noqa: F401  (its import sets the level this overrides)
+
+    dask_log = logging.getLogger("distributed")
+    old = dask_log.level
+    dask_log.setLevel(max(old, logging.WARNING))
     try:
         yield
     finally:
-        batched.setLevel(old)
+        dask_log.setLevel(old)
 
 
 def check_remote(address: str, track: bool = True) -> None:
@@ -207,7 +212,7 @@ def run_sweep(
             local.append(start_local_cluster(workers))
             ahead.append(SharedAhead(local[0], branches[0].cfg, get_settings().store_url))
 
-    with closed_comms_quiet(), prefect_api(while_starting=while_prefect_starts):
+    with dask_notes_quiet(), prefect_api(while_starting=while_prefect_starts):
         try:
             for cluster in local:
                 warm_other_workers(cluster)
@@ -324,12 +329,15 @@ def sweep_flow(
     rows, episodes, states = [], [], {}
     for b, futs in zip(branches, futures, strict=True):
         manifests: dict[str, Manifest] = {n: f.result() for n, f in futs.items()}
-        states[f"{b.scenario}/seed{b.seed}"] = {n: str(f.state.name) for n, f in futs.items()}
+        branch = states[f"{b.scenario}/seed{b.seed}"] = {
+            n: str(f.state.name) for n, f in futs.items()
+        }
         comp_tables = store.load_tables(manifests["compare"])
         ilc, online = (store.load_tables(manifests[n]) for n in ("ilc_study", "online"))
         rows.append(branch_rows(b.scenario, b.seed, comp_tables, ilc, online))
         episodes.append(comp_tables["episodes"].assign(scenario=b.scenario))
-        logger.info("sweep branch %s seed %d: %s", b.scenario, b.seed, states)
+        done = ", ".join(f"{n} {state}" for n, state in branch.items())
+        logger.info("sweep branch %s seed %d: %s", b.scenario, b.seed, done)
     _drain_dask_workers()
     per_seed = pd.concat(rows, ignore_index=True)
     summary = summarize(per_seed)

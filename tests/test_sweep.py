@@ -26,23 +26,25 @@ def test_bad_grid_fails_before_any_compute():
         branch_configs(str(QUICK), ["paper"], [])
 
 
-def test_closed_comm_notes_are_kept_off_only_while_a_sweep_runs(
+def test_dask_notes_are_kept_off_only_while_a_sweep_runs(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    from flows.sweep import closed_comms_quiet
+    import distributed  # noqa: F401  (sets the level of its loggers on import)
 
-    batched = logging.getLogger("distributed.batched")
-    before = batched.level
+    from flows.sweep import dask_notes_quiet
+
     caplog.set_level(logging.INFO)
-    with closed_comms_quiet():
-        batched.info("Batched Comm Closed")
-        batched.warning("a real problem")
-        logging.getLogger("distributed.worker").info("other notes still show")
-    batched.info("after the sweep")
-    assert batched.level == before
+    before = logging.getLogger("distributed").level
+    with dask_notes_quiet():
+        logging.getLogger("distributed.batched").info("Batched Comm Closed")
+        logging.getLogger("distributed.scheduler").info("Register worker")
+        logging.getLogger("distributed.nanny").warning("a real problem")
+        logging.getLogger("ilcirl.sweep").info("our own notes still show")
+    logging.getLogger("distributed.scheduler").info("after the sweep")
+    assert logging.getLogger("distributed").level == before
     assert [r.getMessage() for r in caplog.records] == [
         "a real problem",
-        "other notes still show",
+        "our own notes still show",
         "after the sweep",
     ]
 
