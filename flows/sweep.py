@@ -148,23 +148,37 @@ def warm_other_workers(cluster: Any) -> None:
         client.run(warm_in_background, wait=False)
 
 
+class _NoDashboardLink(logging.Filter):
+    """Drop ``prefect-dask``'s note of a dashboard link: a local sweep's cluster has no
+    dashboard (``dashboard_address=None``), though the link is printed all the same."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("The Dask dashboard is available")
+
+
 @contextlib.contextmanager
-def dask_notes_quiet() -> Iterator[None]:
+def dask_notes_quiet(local: bool = True) -> Iterator[None]:
     """Keep Dask's INFO notes off the terminal while a sweep runs: the scheduler's and the
     nannies' of the local cluster (which run in this process: every worker that
     registers, every client that connects, every comm that closes) and a client's
     "Batched Comm Closed", with its traceback, when its scheduler closes at the end. This
     is what Dask's ``LocalCluster`` means to do (``silence_logs=WARNING``) but does only
-    while it starts. Warnings and errors still show."""
+    while it starts. Warnings and errors still show. With ``local``, also the link to a
+    dashboard the local cluster does not have."""
     import distributed  # noqa: F401  (its import sets the level this overrides)
 
     dask_log = logging.getLogger("distributed")
+    runner_log = logging.getLogger("prefect.task_runner.dask")
+    no_link = _NoDashboardLink()
     old = dask_log.level
     dask_log.setLevel(max(old, logging.WARNING))
+    if local:
+        runner_log.addFilter(no_link)
     try:
         yield
     finally:
         dask_log.setLevel(old)
+        runner_log.removeFilter(no_link)
 
 
 def check_remote(address: str, track: bool = True) -> None:
@@ -212,7 +226,7 @@ def run_sweep(
             local.append(start_local_cluster(workers))
             ahead.append(SharedAhead(local[0], branches[0].cfg, get_settings().store_url))
 
-    with dask_notes_quiet(), prefect_api(while_starting=while_prefect_starts):
+    with dask_notes_quiet(local=not address), prefect_api(while_starting=while_prefect_starts):
         try:
             for cluster in local:
                 warm_other_workers(cluster)

@@ -35,17 +35,27 @@ def test_dask_notes_are_kept_off_only_while_a_sweep_runs(
 
     caplog.set_level(logging.INFO)
     before = logging.getLogger("distributed").level
+    runner = logging.getLogger("prefect.task_runner.dask")
+    link = "The Dask dashboard is available at http://127.0.0.1:8787/status"
     with dask_notes_quiet():
         logging.getLogger("distributed.batched").info("Batched Comm Closed")
         logging.getLogger("distributed.scheduler").info("Register worker")
         logging.getLogger("distributed.nanny").warning("a real problem")
         logging.getLogger("ilcirl.sweep").info("our own notes still show")
+        runner.info(link)  # the local cluster has no dashboard
+        runner.info("Connecting to an existing Dask cluster")
+    with dask_notes_quiet(local=False):
+        runner.info(link)  # a remote scheduler may have one
     logging.getLogger("distributed.scheduler").info("after the sweep")
+    runner.info(link)
     assert logging.getLogger("distributed").level == before
     assert [r.getMessage() for r in caplog.records] == [
         "a real problem",
         "our own notes still show",
+        "Connecting to an existing Dask cluster",
+        link,
         "after the sweep",
+        link,
     ]
 
 
