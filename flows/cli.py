@@ -220,6 +220,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_ui(args: argparse.Namespace) -> int:
     """``ilcirl ui``: ``mlflow ui`` on the embedded store, bound to 127.0.0.1."""
+    if not 1 <= args.port <= 65535:
+        raise UsageError(f"--port {args.port}: must be a TCP port, 1-65535")
     from tasks.tracking import Tracker, experiment_url
 
     tracker = Tracker()
@@ -246,9 +248,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     """``ilcirl sweep``: seeds x scenarios through Prefect on Dask, summarized over seeds."""
     from flows.preflight import preflight
     from flows.sweep import check_remote, run_sweep
+    from flows.sweep_grid import branch_configs
 
     if args.workers < 1:
         raise UsageError(f"--workers {args.workers}: must be at least 1")
+    branch_configs(args.config, args.scenarios, args.seeds, list(args.overrides))  # the grid
     if args.address:  # before anything is checked or started
         check_remote(args.address, track=not args.no_track)
     t0 = time.perf_counter()
@@ -340,6 +344,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     for noisy in ("httpx", "httpcore", "alembic", "urllib3"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    # MLflow's bar for every artifact it reads back (a run's config, a report's figures)
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     args = build_parser().parse_args(argv)
     errors = expected_errors()
     for name in ("prefect.flow_runs", "prefect.task_runs"):

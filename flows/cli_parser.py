@@ -107,7 +107,12 @@ def _add_service_commands(sub: Any) -> None:
     )
     p.add_argument("run", help="MLflow pipeline run id (or prefix), or a config YAML path")
     _add_overrides(p, "overrides when RUN is a config")
-    p.add_argument("--out", type=Path, default=None, help="output file (default data/reports/)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output file, or a folder to write it into (default data/reports/)",
+    )
 
 
 def _add_sweep_command(sub: Any) -> None:

@@ -10,8 +10,10 @@ stage links to its MLflow run page (machine-learning view of MLflow's UI).
 from __future__ import annotations
 
 import base64
+import hashlib
 import html
 import json
+import logging
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -26,6 +28,8 @@ from tasks._stage import StageSpec, default_store
 from tasks.settings import get_settings
 from tasks.store import ArtifactStore, Manifest
 from tasks.tracking import Tracker, run_url
+
+log = logging.getLogger("ilcirl.report")
 
 #: where ``ilcirl ui`` serves the embedded store by default (links of a report need one)
 DEFAULT_UI = "http://127.0.0.1:5000"
@@ -231,6 +235,10 @@ def render_html(
 def build_report(run: str, overrides: list[str] | None = None, out: Path | None = None) -> Path:
     """Write the HTML report of ``run`` (an MLflow pipeline run id or a config path).
 
+    ``out`` is the file to write, or an existing folder to write the default file name
+    into. A config report with overrides is named after the config and a hash of its
+    values (``config-quick-1a2b3c4d.html``), so it does not replace the plain config's.
+
     Returns
     -------
     Path
@@ -246,6 +254,9 @@ def build_report(run: str, overrides: list[str] | None = None, out: Path | None 
     if run.endswith((".yaml", ".yml")) or Path(run).is_file():
         config, entries = stages_from_config(run, overrides)
         name, title = f"config-{config['name']}", f"ilcirl report: config {config['name']}"
+        if overrides:
+            digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+            name, title = f"{name}-{digest[:8]}", f"{title} with {' '.join(overrides)}"
     else:
         config, entries, run_id, experiment_id = stages_from_run(run)
         name, title = f"run-{run_id}", f"ilcirl report: pipeline run {run_id}"
@@ -253,7 +264,17 @@ def build_report(run: str, overrides: list[str] | None = None, out: Path | None 
         raise ReportError(
             f"no stage of {run!r} is in the artifact store {store.root}; run the pipeline first"
         )
-    target = out or (get_settings().data_dir / "reports" / f"{name}.html")
+    missing = [e.name for e in entries if not e.manifest and e.status != "not run"]
+    if missing:
+        log.warning(
+            "%d of %d stages are not in the artifact store (%s): the report marks them missing",
+            len(missing),
+            len(entries),
+            ", ".join(missing),
+        )
+    target = out or (get_settings().data_dir / "reports")
+    if target.is_dir() or out is None:
+        target = target / f"{name}.html"
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_text(render_html(title, config, entries, store, experiment_id))
     return target

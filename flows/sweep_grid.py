@@ -41,19 +41,27 @@ def branch_configs(
     Raises
     ------
     SweepError
-        If a scenario is unknown for the config's plant or no seed / scenario is given.
+        If a scenario is unknown for the config's plant, no seed or scenario is given, a
+        seed is negative, or a seed or scenario is given twice.
     ConfigError
         If an override makes a config invalid.
     """
     if not seeds:
-        raise SweepError("sweep: give at least one seed")
+        raise SweepError("give at least one seed")
     if not scenarios:
-        raise SweepError("sweep: give at least one scenario")
+        raise SweepError("give at least one scenario")
+    negative = [int(s) for s in seeds if int(s) < 0]
+    if negative:
+        raise SweepError(f"seeds {negative}: a seed is an integer >= 0")
+    for name, given in (("seed", [int(s) for s in seeds]), ("scenario", list(scenarios))):
+        twice = sorted({g for g in given if given.count(g) > 1}, key=str)
+        if twice:  # the same branch twice would count as two seeds in the statistics
+            raise SweepError(f"{name}(s) {twice} given more than once; give each once")
     path = resolve_config_path(config_path)
     known = scenarios_of(load_config(path, list(overrides)))
     unknown = [s for s in scenarios if s not in known]
     if unknown:
-        raise SweepError(f"sweep: unknown scenario(s) {unknown}; known: {sorted(known)}")
+        raise SweepError(f"unknown scenario(s) {unknown}; known: {sorted(known)}")
     out = []
     for sc in scenarios:
         for s in seeds:

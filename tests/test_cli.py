@@ -166,6 +166,24 @@ def test_bad_values_give_one_line_and_rc_2_before_anything_starts(
 
 
 @pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["ui", "--port", "-5"], "--port -5: must be a TCP port, 1-65535"),
+        (["ui", "--port", "70000"], "--port 70000: must be a TCP port, 1-65535"),
+        (["sweep", "--seeds", "0", "0"], "seed(s) [0] given more than once"),
+        (["sweep", "--seeds", "-1"], "seeds [-1]: a seed is an integer >= 0"),
+        (["sweep", "--scenarios", "nope"], "ilcirl sweep: unknown scenario(s) ['nope']"),
+    ],
+)
+def test_bad_command_arguments_give_one_line_before_anything_starts(
+    data_dir: Path, capsys: pytest.CaptureFixture, argv: list[str], needle: str
+) -> None:
+    assert main(argv) == 2
+    assert needle in _one_line(capsys)
+    assert not data_dir.exists()
+
+
+@pytest.mark.parametrize(
     ("content", "needle"),
     [
         (b"", "is empty"),

@@ -108,7 +108,7 @@ def test_rl_figures_cover_figs_9_to_16(tiny):
         assert len(_png(fig)) > 2000
 
 
-def test_report_regenerates_from_artifacts_alone(tmp_path: Path, monkeypatch):
+def test_report_regenerates_from_artifacts_alone(tmp_path: Path, monkeypatch, caplog):
     from flows.registry import load_stages
     from flows.report import ReportError, build_report
 
@@ -141,3 +141,15 @@ def test_report_regenerates_from_artifacts_alone(tmp_path: Path, monkeypatch):
     # nothing stored for another config: a clear error, no computation
     with pytest.raises(ReportError, match="no stage of"):
         build_report(str(cfg_file), ["seed=99", "plant.CB_sp=0.57"], tmp_path / "c.html")
+    # into a folder: named after the config and its overrides' values, so another set of
+    # overrides gets a file of its own; stages that are not stored are named in a warning
+    folder = tmp_path / "reports"
+    folder.mkdir()
+    into = build_report(str(cfg_file), overrides, folder)
+    assert into.parent == folder and re.fullmatch(r"config-quick-[0-9a-f]{8}\.html", into.name)
+    assert strip(into.read_text()) == strip(page.read_text())
+    caplog.clear()
+    other = build_report(str(cfg_file), [*overrides, "online.episodes=4"], folder)
+    assert other.parent == folder and other.name != into.name
+    (warning,) = [r.getMessage() for r in caplog.records if r.name == "ilcirl.report"]
+    assert warning.startswith("3 of 7 stages are not in the artifact store (online, baseline,")

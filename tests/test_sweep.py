@@ -24,6 +24,12 @@ def test_bad_grid_fails_before_any_compute():
         branch_configs(str(QUICK), ["paper", "nope"], [0])
     with pytest.raises(SweepError, match="at least one seed"):
         branch_configs(str(QUICK), ["paper"], [])
+    with pytest.raises(SweepError, match=r"seed\(s\) \[0\] given more than once"):
+        branch_configs(str(QUICK), ["paper"], [0, 1, 0])
+    with pytest.raises(SweepError, match=r"scenario\(s\) \['paper'\] given more than once"):
+        branch_configs(str(QUICK), ["paper", "stationary", "paper"], [0])
+    with pytest.raises(SweepError, match=r"seeds \[-1\]: a seed is an integer >= 0"):
+        branch_configs(str(QUICK), ["paper"], [0, -1])
 
 
 def test_dask_notes_are_kept_off_only_while_a_sweep_runs(
