@@ -111,8 +111,9 @@ def _print_where(result: dict[str, Any], t0: float) -> None:
 def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | None) -> int:
     """``run`` and ``explore``: check, print the plan, then run the pipeline flow."""
     from flows.preflight import preflight, print_plan
-    from flows.registry import load_stages, plan
+    from flows.registry import check_upstream_stored, load_stages, plan
     from flows.store_run import can_skip_prefect, run_from_store
+    from tasks._stage import default_store
     from tasks.tracking import Tracker
 
     t0 = time.perf_counter()
@@ -120,6 +121,7 @@ def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | Non
     stages = load_stages(names)
     actions = plan(list(names), **flags)
     rows = print_plan(stages, cfg, actions)
+    check_upstream_stored(stages, rows, default_store())
     if can_skip_prefect(rows):
         print("  (no temporary Prefect server: nothing runs; the record goes to MLflow)")
         Tracker().check()

@@ -24,6 +24,7 @@ from flows.registry import (
     Stage,
     critical_path_seconds,
     load_stages,
+    missing_upstream_error,
     plan,
     resolve_config_path,
     stage_keys,
@@ -69,11 +70,8 @@ def _run_one_stage(
 
 def _check_upstream(st: Stage, have: Mapping[str, object]) -> None:
     missing = [u for u in st.spec.upstream if have.get(u) is None]
-    if missing:
-        raise PipelineError(
-            f"stage {st.spec.name} needs the artifacts of {missing}, which are not in the "
-            f"store for this config; run the pipeline without --only first"
-        )
+    if missing:  # an artifact gone since the plan was checked
+        raise missing_upstream_error(st.spec.name, missing)
 
 
 def _side_by_side(

@@ -98,5 +98,10 @@ def print_plan(
             f"(longest: {top.name}, {format_duration(top.seconds)})"
         )
     else:
-        print("  nothing to compute: every stage is taken from the store")
+        stored = sum(r.outcome == "store" for r in rows)
+        skipped = len(rows) - stored
+        if skipped:
+            print(f"  nothing to compute: {stored} stage(s) from the store, {skipped} skipped")
+        else:
+            print("  nothing to compute: every stage is taken from the store")
     return rows

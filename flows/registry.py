@@ -117,7 +117,9 @@ def plan(
     Raises
     ------
     PipelineError
-        If ``only``, ``refresh`` or ``until`` is not a stage name.
+        If ``only``, ``refresh`` or ``until`` is not a stage name, if ``only`` comes after
+        ``until`` (nothing would run), or if no stage that runs is one ``refresh`` would
+        recompute.
     """
     names = list(names)
     for flag, value in (("--only", only), ("--refresh", refresh), ("--until", until)):
@@ -125,13 +127,59 @@ def plan(
             raise PipelineError(f"{flag} {value!r} is not a stage; stages are {names}")
     first_refresh = names.index(refresh) if refresh is not None else len(names)
     last = names.index(until) if until is not None else len(names) - 1
+    if only is not None and names.index(only) > last:
+        raise PipelineError(
+            f"--only {only!r} with --until {until!r}: {only} comes after {until}, so no "
+            "stage would run; give one of them"
+        )
     actions: dict[str, Action] = {}
     for i, name in enumerate(names):
         if (only is not None and name != only) or i > last:
             actions[name] = "skip"
         else:
             actions[name] = "refresh" if i >= first_refresh else "run"
+    if refresh is not None and "refresh" not in actions.values():
+        limit = f"--only {only!r}" if only is not None else f"--until {until!r}"
+        raise PipelineError(
+            f"--refresh {refresh!r} with {limit}: no stage from {refresh} on would run, so "
+            "nothing would be recomputed"
+        )
     return actions
+
+
+def missing_upstream_error(stage: str, missing: Sequence[str]) -> PipelineError:
+    """The error of a stage asked to compute while upstream artifacts are not stored."""
+    return PipelineError(
+        f"stage {stage} needs the artifacts of {list(missing)}, which are not in the "
+        "store for this config; run the pipeline without --only first"
+    )
+
+
+def check_upstream_stored(
+    stages: Sequence[Stage], rows: Sequence[PlanRow], store: ArtifactStore
+) -> None:
+    """Refuse a plan (before anything starts) in which a stage computes while one of its
+    upstream stages is skipped and not in the store.
+
+    Raises
+    ------
+    PipelineError
+        Naming the stage and the upstream artifacts it lacks.
+    """
+    by_name = {r.name: r for r in rows}
+    for st in stages:
+        row = by_name[st.spec.name]
+        if row.outcome not in ("compute", "recompute"):
+            continue
+        missing = [
+            u
+            for u in st.spec.upstream
+            if (up := by_name.get(u)) is not None
+            and up.outcome == "skip"
+            and store.lookup(u, up.key).status != "hit"
+        ]
+        if missing:
+            raise missing_upstream_error(st.spec.name, missing)
 
 
 @dataclass(frozen=True)

@@ -183,6 +183,16 @@ def test_bad_command_arguments_give_one_line_before_anything_starts(
     assert not data_dir.exists()
 
 
+def test_only_without_its_upstream_in_the_store_stops_before_prefect_starts(
+    data_dir: Path, capsys: pytest.CaptureFixture
+) -> None:
+    assert main(["run", "--config", str(QUICK), "--only", "ltv"]) == 2
+    err = _one_line(capsys)
+    assert "stage ltv needs the artifacts of ['rto'], which are not in the store" in err
+    assert not (data_dir / "prefect" / "prefect.db").exists()  # no Prefect server started
+    assert not (data_dir / "mlflow.db").exists()
+
+
 @pytest.mark.parametrize(
     ("content", "needle"),
     [

@@ -58,6 +58,14 @@ def test_plan_only_and_refresh() -> None:
     assert plan(names, refresh="a", until="a") == {"a": "refresh", "b": "skip", "c": "skip"}
     with pytest.raises(PipelineError, match=r"--only 'x' is not a stage; stages are \['a'"):
         plan(names, "x", None)
+    # flags that leave nothing to do, or a refresh that recomputes nothing, are refused
+    with pytest.raises(PipelineError, match="--only 'c' with --until 'b': c comes after b"):
+        plan(names, only="c", until="b")
+    with pytest.raises(PipelineError, match="--refresh 'c' with --until 'b': no stage from c"):
+        plan(names, refresh="c", until="b")
+    with pytest.raises(PipelineError, match="--refresh 'b' with --only 'a': no stage from b"):
+        plan(names, only="a", refresh="b")
+    assert plan(names, only="b", until="b") == {"a": "skip", "b": "run", "c": "skip"}
 
 
 @pytest.mark.flow
