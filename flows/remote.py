@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import socket
 from urllib.parse import urlsplit
 
 from tasks.settings import Settings
@@ -37,6 +38,36 @@ def is_loopback(address: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def scheduler_problem(address: str, timeout_s: float = 5.0) -> str | None:
+    """Why no Dask scheduler can be reached at ``address``, or ``None`` if one accepts a
+    TCP connection there (within ``timeout_s``; Dask's own client would wait 30 s).
+
+    Addresses of protocols other than ``tcp``, ``tls``, ``ws`` and ``wss`` are left to Dask.
+    """
+    text = address.strip()
+    parts = urlsplit(text if "://" in text else f"tcp://{text}")
+    if parts.scheme not in ("tcp", "tls", "ws", "wss"):
+        return None
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if not parts.hostname or port is None:
+        return (
+            f"--address {address!r}: expected a Dask scheduler's address, tcp://HOST:PORT "
+            "(e.g. tcp://10.0.0.5:8786)"
+        )
+    try:
+        with socket.create_connection((parts.hostname, port), timeout=timeout_s):
+            return None
+    except OSError as err:
+        reason = err.strerror or type(err).__name__
+        return (
+            f"--address {address}: no Dask scheduler answers there ({reason}); start one "
+            "(`dask scheduler`) or fix the address"
+        )
 
 
 # long: its docstring; one check per setting

@@ -187,10 +187,14 @@ def check_remote(address: str, track: bool = True) -> None:
     Raises
     ------
     SweepError
-        One line per setting that must change (:func:`flows.remote.remote_problems`).
+        If no scheduler answers at ``address`` (:func:`flows.remote.scheduler_problem`),
+        or one line per setting that must change (:func:`flows.remote.remote_problems`).
     """
-    from flows.remote import remote_problems
+    from flows.remote import remote_problems, scheduler_problem
 
+    unreachable = scheduler_problem(address)
+    if unreachable:
+        raise SweepError(unreachable)
     problems = remote_problems(address, get_settings(), track)
     if problems:
         raise SweepError("\n".join(problems))

@@ -212,6 +212,8 @@ def test_a_remote_scheduler_refuses_servers_its_workers_cannot_reach(
     from flows.remote import remote_problems
     from flows.sweep import SweepError, check_remote
 
+    # the schedulers named here are made up: reaching one is the next test's matter
+    monkeypatch.setattr("flows.remote.scheduler_problem", lambda address: None)
     s = Settings.from_env()  # temporary Prefect server, SQLite MLflow, default folder
     assert remote_problems("tcp://127.0.0.1:8786", s) == []
     problems = remote_problems("tcp://scheduler.cluster:8786", s)
@@ -230,3 +232,25 @@ def test_a_remote_scheduler_refuses_servers_its_workers_cannot_reach(
     monkeypatch.delenv("PREFECT_API_URL")
     with pytest.raises(SweepError, match="PREFECT_API_URL is not set"):
         check_remote("scheduler.cluster:8786")
+
+
+def test_a_scheduler_that_does_not_answer_is_named_at_once() -> None:
+    import socket
+    import time
+
+    from flows.remote import scheduler_problem
+    from flows.sweep import SweepError, check_remote
+
+    with socket.socket() as listening:
+        listening.bind(("127.0.0.1", 0))
+        listening.listen()
+        port = listening.getsockname()[1]
+        assert scheduler_problem(f"tcp://127.0.0.1:{port}") is None
+        assert scheduler_problem(f"127.0.0.1:{port}") is None
+    t0 = time.monotonic()  # closed now: refused at once
+    with pytest.raises(SweepError, match=rf"--address tcp://127.0.0.1:{port}: no Dask sched"):
+        check_remote(f"tcp://127.0.0.1:{port}")
+    assert time.monotonic() - t0 < 5
+    for bad in ("notaurl", "tcp://host-without-port", "tcp://:8786"):
+        assert "expected a Dask scheduler's address, tcp://HOST:PORT" in str(scheduler_problem(bad))
+    assert scheduler_problem("inproc://192.168.1.2/1234/1") is None  # left to Dask
