@@ -28,8 +28,36 @@ def _format_errors(err: ValidationError) -> str:
         loc = ".".join(str(p) for p in e["loc"]) or "<root>"
         value = e.get("input")
         shown = "" if isinstance(value, dict | list | tuple) else f" = {value!r}"
-        lines.append(f"config field '{loc}'{shown}: {e['msg']}")
+        msg = e["msg"]
+        known = _fields_at(tuple(e["loc"])[:-1]) if e["type"] == "extra_forbidden" else None
+        if known is not None:
+            parent = ".".join(str(p) for p in e["loc"][:-1])
+            msg = (
+                f"not a field; the fields of '{parent}' are {known}"
+                if parent
+                else (f"not a section; the sections are {known}")
+            )
+        lines.append(f"config field '{loc}'{shown}: {msg}")
     return _one_message(lines)
+
+
+def _fields_at(loc: tuple[Any, ...]) -> list[str] | None:
+    """The field names of the config section at ``loc``; ``None`` where that is not one
+    model (a section of several kinds, a list)."""
+    model: type[BaseModel] = ExperimentConfig
+    for part in loc:
+        field = model.model_fields.get(str(part))
+        if field is None:
+            return None
+        models = [
+            m
+            for m in _members(field.annotation)
+            if isinstance(m, type) and issubclass(m, BaseModel)
+        ]
+        if len(models) != 1:
+            return None
+        model = models[0]
+    return sorted(model.model_fields)
 
 
 def _one_message(lines: list[str]) -> str:
