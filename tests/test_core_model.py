@@ -79,6 +79,7 @@ def test_quick_yaml_has_the_same_physics():
         ),
         ("disturbance.plant_overrides.kinetics_scale=3", "kinetics_scale"),
         ("ppo.gamma=1.5", "'ppo.gamma' = 1.5: Input should be less than or equal to 1"),
+        ("ppo.batch_size=1000", "batch_size=1000 must not exceed n_steps=120, the experience"),
         ("ilc.bathces=3", "'ilc.bathces' = 3: not a field; the fields of 'ilc' are ['P0_off"),
         ("ilcc.batches=3", "'ilcc': not a section; the sections are ['disturbance', 'explo"),
     ],

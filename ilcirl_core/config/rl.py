@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ilcirl_core.config.sections import _Frozen
 
@@ -41,6 +41,15 @@ class PPOConfig(_Frozen):
     target_kl: float | None = Field(
         None, gt=0, description="SB3's early stop of an update on the approximate KL (None: off)"
     )
+
+    @model_validator(mode="after")
+    def _batch_within_rollout(self) -> PPOConfig:
+        if self.batch_size > self.n_steps:  # SB3 would cut every mini-batch to n_steps
+            raise ValueError(
+                f"batch_size={self.batch_size} must not exceed n_steps={self.n_steps}, the "
+                "experience of one update"
+            )
+        return self
 
 
 class PretrainConfig(_Frozen):
