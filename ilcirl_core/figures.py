@@ -10,9 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from ilcirl_core.plant import BatchPlant
-from ilcirl_core.plotting import metric_curves, trajectory_3d
+from ilcirl_core.plotting import MARKED_POINTS, metric_curves, trajectory_3d
 
 #: states of one unit share a panel of the nominal figure unless their peaks differ more
 PANEL_RANGE_RATIO = 20.0
@@ -207,7 +208,13 @@ def pretrain_figures(tables: dict[str, pd.DataFrame], plant: BatchPlant) -> dict
     if curve is not None and "imitation_mean" in curve:
         fig = Figure(figsize=(7.0, 4.2), layout="constrained")
         ax = fig.add_subplot()
-        ax.plot(np.arange(1, len(curve) + 1), curve["imitation_mean"], label="PPO (Algorithm 1)")
+        ax.plot(
+            np.arange(1, len(curve) + 1),
+            curve["imitation_mean"],
+            marker="o" if len(curve) <= MARKED_POINTS else None,
+            ms=3,
+            label="PPO (Algorithm 1)",
+        )
         bc = tables.get("bc_curve")
         if bc is not None and "rmse_input" in bc:
             ax.axhline(
@@ -217,6 +224,7 @@ def pretrain_figures(tables: dict[str, pd.DataFrame], plant: BatchPlant) -> dict
                 label="behaviour cloning (final RMSE)",
             )
         ax.set_xlabel("episode")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylabel("mean |a − u_ILC| (input scale)")
         ax.set_yscale("log")
         ax.set_title("imitation error during pretraining")

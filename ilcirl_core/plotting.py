@@ -12,6 +12,12 @@ import matplotlib as mpl
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+
+#: line styles cycled over a figure's groups, so that curves that coincide stay visible
+STYLES = ("-", "--", ":", "-.")
+#: curves of at most this many points get a marker on each (a single point is visible)
+MARKED_POINTS = 30
 
 
 def trajectory_3d(  # long: its numpydoc docstring
@@ -81,6 +87,7 @@ def trajectory_3d(  # long: its numpydoc docstring
         )
     ax.set_xlabel(time_label)
     ax.set_ylabel(episode_col)
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # batches and episodes count
     ax.set_zlabel(label)
     ax.set_title(title or f"{label} over {episode_col}es")
     if reference is not None:
@@ -107,10 +114,18 @@ def metric_curves(
     fig = Figure(figsize=(7.0, 4.2), layout="constrained")
     ax = fig.add_subplot()
     sub = metrics[metrics["metric"] == metric]
-    for name, g in sub.groupby(group, sort=False):
+    for i, (name, g) in enumerate(sub.groupby(group, sort=False)):
         stats = g.groupby(x)["value"]
         med = stats.median()
-        ax.plot(med.index, med.to_numpy(), lw=1.5, label=str(name))
+        ax.plot(
+            med.index,
+            med.to_numpy(),
+            lw=1.5,
+            ls=STYLES[i % len(STYLES)],
+            marker="o" if len(med) <= MARKED_POINTS else None,
+            ms=3,
+            label=str(name),
+        )
         if "seed" in g.columns and g["seed"].nunique() > 1:
             ax.fill_between(
                 med.index,
@@ -121,6 +136,7 @@ def metric_curves(
     if logy and (sub["value"] > 0).all():
         ax.set_yscale("log")
     ax.set_xlabel(x)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel(ylabel or metric)
     ax.set_title(title or f"{metric} per {x}")
     ax.grid(alpha=0.3)
