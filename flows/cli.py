@@ -104,6 +104,8 @@ def _print_where(result: dict[str, Any], t0: float) -> None:
         print(f"  {run_url(tracker.ui_address, result['experiment_id'], run_id)}")
     else:
         print("  browse it with `ilcirl ui` (it prints the address of the runs table)")
+    if result.get("report"):
+        print(f"run report {result['report']}")
     print(f"wall time {time.perf_counter() - t0:.1f} s")
 
 

@@ -50,10 +50,10 @@ def write_report(
     parent: str,
     logger: logging.Logger | logging.LoggerAdapter[logging.Logger],
     publish: Callable[[Path], None] | None = None,
-) -> None:
+) -> Path | None:
     """The run report, from the stored artifacts, logged with the parent run (and handed
-    to ``publish``, e.g. a Prefect link artifact). A report problem is a warning: it must
-    not fail a finished pipeline."""
+    to ``publish``, e.g. a Prefect link artifact); its path, ``None`` if it could not be
+    written. A report problem is a warning: it must not fail a finished pipeline."""
     try:
         from flows.report import build_report
 
@@ -62,8 +62,10 @@ def write_report(
         if publish is not None:
             publish(page)
         logger.info("run report: %s", page)
+        return page
     except Exception as err:
         logger.warning("run report not written: %s: %s", type(err).__name__, err)
+        return None
 
 
 def finish_pipeline(
@@ -75,9 +77,10 @@ def finish_pipeline(
     publish: Callable[[Path], None] | None = None,
 ) -> dict[str, Any]:
     """Write the run report, close the parent run and return the run's summary (parent
-    run, experiment, config hash, each stage's key, state and source)."""
+    run, experiment, config hash, each stage's key, state and source, the report's path
+    or ``None``)."""
     ran = [n for n, r in report.items() if r["source"] in ("computed", "recomputed")]
-    write_report(tracker, parent, logger, publish)
+    page = write_report(tracker, parent, logger, publish)
     tracker.finish(
         parent,
         "FINISHED",
@@ -89,6 +92,7 @@ def finish_pipeline(
         "experiment_id": tracker.experiment_id(),
         "config_hash": cfg.config_hash(),
         "stages": dict(report),
+        "report": None if page is None else str(page),
     }
 
 

@@ -237,6 +237,9 @@ def test_the_command_exits_promptly_after_its_summary(tmp_path: Path, command: l
     assert "Error logging to API" not in out
     assert "Traceback" not in out
     assert "never awaited" not in out  # the workers' drain of their logs was awaited
+    if command == ["run"]:  # the summary says where the run report is
+        (page,) = [ln[len("run report ") :] for ln in lines if ln.startswith("run report ")]
+        assert Path(page.strip()).is_file()
 
 
 def _eval_rows(episode: int, agent_mse: float, agent_cost: float) -> list[dict]:
