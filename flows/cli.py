@@ -188,7 +188,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     for r in rows:
         found = store.lookup(r.name, r.key)
         state = {"hit": "stored"}.get(found.status, found.status)
-        created, detail = "", format_duration(r.seconds) + " to compute"
+        created, detail = "", f"{format_duration(r.seconds)} to compute ({r.basis})"
         if found.manifest is not None:
             m = found.manifest
             created = m["created_at"]
