@@ -58,7 +58,10 @@ def test_plant_section_is_a_union_discriminated_by_kind():
     assert isinstance(config_from_dict({"plant": {"T_max": 350.0}}).plant, BatchReactorConfig)
     cfg = config_from_dict({"plant": {"kind": "photo_production", "k_s": 190.0}})
     assert isinstance(cfg.plant, PhotoProductionConfig) and cfg.plant.k_s == 190.0
-    with pytest.raises(ConfigError, match="does not match any of the expected tags"):
+    with pytest.raises(
+        ConfigError,
+        match=r"'plant\.kind' = 'fermenter': not a kind; the kinds are 'batch_reactor', 'photo",
+    ):
         config_from_dict({"plant": {"kind": "fermenter"}})
     with pytest.raises(ConfigError, match="Extra inputs are not permitted"):
         config_from_dict({"plant": {"kind": "photo_production", "T_max": 300.0}})

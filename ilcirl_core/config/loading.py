@@ -29,6 +29,10 @@ def _format_errors(err: ValidationError) -> str:
         value = e.get("input")
         shown = "" if isinstance(value, dict | list | tuple) else f" = {value!r}"
         msg = e["msg"]
+        if e["type"] == "union_tag_invalid":  # a section of several kinds (the plant's)
+            ctx = e.get("ctx", {})
+            loc, shown = f"{loc}.kind", f" = {ctx.get('tag')!r}"
+            msg = f"not a kind; the kinds are {ctx.get('expected_tags')}"
         known = _fields_at(tuple(e["loc"])[:-1]) if e["type"] == "extra_forbidden" else None
         if known is not None:
             parent = ".".join(str(p) for p in e["loc"][:-1])
