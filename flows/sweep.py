@@ -23,6 +23,7 @@ import json
 import logging
 import time
 from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -30,11 +31,14 @@ import pandas as pd
 from prefect import flow
 from prefect.logging import get_run_logger
 
-from flows.registry import Stage, critical_path_seconds, load_stages
+from flows.registry import Stage, critical_path_seconds, load_stages, stage_keys
+from flows.store_run import NO_FLOW_RUN, flow_runs_marked_running
 from flows.sweep_grid import Branch, SweepError, branch_configs, scenarios_of, sweep_key
 from flows.sweep_summary import branch_rows, episode_figures, summarize, summary_markdown
 from tasks._prefect import source_of
+from tasks._run import run_stage
 from tasks._stage import default_store
+from tasks.prefect_artifacts import STATE_NAMES
 from tasks.prefect_server import drain_prefect_services_async, prefect_api
 from tasks.settings import Services, get_settings
 from tasks.store import Manifest
@@ -222,6 +226,8 @@ def run_sweep(
         check_remote(address, track)
     if track:  # an unreachable tracking server fails here, before any compute
         Tracker().check()
+    if can_skip_prefect(branches):
+        return sweep_from_store(config_path, scenarios, seeds, overrides, track)
     local: list[Any] = []
     ahead: list[SharedAhead] = []
 
@@ -343,60 +349,171 @@ def sweep_flow(
     logger.info("sweep: %d branches (%s × seeds %s) on Dask", len(branches), scenarios, seeds)
     services = Services.current()
     futures = _submit(stages, branches, services)
-    store = default_store()
-    rows, episodes, states = [], [], {}
+    manifests, sources = [], []
     for b, futs in zip(branches, futures, strict=True):
-        manifests: dict[str, Manifest] = {n: f.result() for n, f in futs.items()}
-        branch = states[f"{b.scenario}/seed{b.seed}"] = {
-            n: str(f.state.name) for n, f in futs.items()
-        }
-        comp_tables = store.load_tables(manifests["compare"])
-        ilc, online = (store.load_tables(manifests[n]) for n in ("ilc_study", "online"))
+        manifests.append({n: f.result() for n, f in futs.items()})
+        sources.append({n: source_of(f.state) for n, f in futs.items()})
+        _log_branch(logger, b, sources[-1])
+    _drain_dask_workers()
+    from prefect.runtime import flow_run
+
+    return _finish_sweep(
+        SweepRecord(config_path, list(scenarios), list(seeds), list(overrides or []), t0),
+        branches,
+        manifests,
+        sources,
+        tracker,
+        logger,
+        flow_run_id=str(flow_run.id),
+        shared_ahead=list(shared_ahead or []),
+    )
+
+
+@dataclass(frozen=True)
+class SweepRecord:
+    """What a sweep was asked for, and when it started (``time.perf_counter``)."""
+
+    config_path: str
+    scenarios: list[str]
+    seeds: list[int]
+    overrides: list[str]
+    t0: float
+
+
+def _log_branch(logger: Any, b: Branch, sources: Mapping[str, str]) -> None:
+    done = ", ".join(f"{n} {STATE_NAMES[src]}" for n, src in sources.items())
+    logger.info("sweep branch %s seed %d: %s", b.scenario, b.seed, done)
+
+
+def _finish_sweep(
+    asked: SweepRecord,
+    branches: Sequence[Branch],
+    manifests: Sequence[Mapping[str, Manifest]],
+    sources: Sequence[Mapping[str, str]],
+    tracker: Tracker | None,
+    logger: Any,
+    flow_run_id: str,
+    shared_ahead: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """Summarize the branches' stored artifacts over seeds, write the sweep's folder and
+    log it to MLflow: the end of a sweep, through Prefect or from the store alone."""
+    store = default_store()
+    rows, episodes = [], []
+    for b, m in zip(branches, manifests, strict=True):
+        comp_tables = store.load_tables(m["compare"])
+        ilc, online = (store.load_tables(m[n]) for n in ("ilc_study", "online"))
         rows.append(branch_rows(b.scenario, b.seed, comp_tables, ilc, online))
         episodes.append(comp_tables["episodes"].assign(scenario=b.scenario))
-        done = ", ".join(f"{n} {state}" for n, state in branch.items())
-        logger.info("sweep branch %s seed %d: %s", b.scenario, b.seed, done)
-    _drain_dask_workers()
     per_seed = pd.concat(rows, ignore_index=True)
     summary = summarize(per_seed)
     key = sweep_key(branches)
     out = get_settings().data_dir / "sweeps" / key
     _write_outputs(out, per_seed, summary, pd.concat(episodes, ignore_index=True))
-    wall = time.perf_counter() - t0
+    wall = time.perf_counter() - asked.t0
+    states = {
+        f"{b.scenario}/seed{b.seed}": {n: STATE_NAMES[src] for n, src in srcs.items()}
+        for b, srcs in zip(branches, sources, strict=True)
+    }
     facts = {
         "key": key,
-        "config_path": config_path,
-        "scenarios": list(scenarios),
-        "seeds": list(seeds),
-        "overrides": list(overrides or []),
+        "config_path": asked.config_path,
+        "scenarios": asked.scenarios,
+        "seeds": asked.seeds,
+        "overrides": asked.overrides,
         "wall_s": round(wall, 1),
         "states": states,
-        "shared_ahead": list(shared_ahead or []),
+        "shared_ahead": shared_ahead,
+        "from_store": flow_run_id == NO_FLOW_RUN,
     }
     (out / "sweep.json").write_text(json.dumps(facts, indent=2))
     run_id = None
     if tracker is not None:
-        run_id = _log_sweep(tracker, branches, futures, out, summary, wall, key)
+        run_id = _log_sweep(
+            tracker, branches, manifests, sources, out, summary, wall, key, flow_run_id
+        )
     logger.info("sweep done in %.1f s: %s", wall, out)
-    return {"key": key, "output": str(out), "mlflow_run_id": run_id, "wall_s": wall}
+    return {
+        "key": key,
+        "output": str(out),
+        "mlflow_run_id": run_id,
+        "wall_s": wall,
+        "from_store": facts["from_store"],
+    }
+
+
+def can_skip_prefect(branches: Sequence[Branch]) -> bool:
+    """A sweep needs neither Prefect nor Dask when every stage of every branch is stored,
+    no Prefect server is configured, and no flow run of the temporary server's database
+    waits to be marked crashed (the rule of a warm ``ilcirl run``)."""
+    import os
+
+    return (
+        not os.environ.get("PREFECT_API_URL", "").strip()
+        and not flow_runs_marked_running(get_settings().prefect_home)
+        and all_stored(branches)
+    )
+
+
+def all_stored(branches: Sequence[Branch]) -> bool:
+    """Whether every stage of every branch is a verified artifact of the store."""
+    stages = load_stages()
+    store = default_store()
+    for b in branches:
+        keys = stage_keys(stages, b.cfg)
+        if any(store.lookup(st.spec.name, keys[st.spec.name]).status != "hit" for st in stages):
+            return False
+    return True
+
+
+def sweep_from_store(
+    config_path: str,
+    scenarios: Sequence[str],
+    seeds: Sequence[int],
+    overrides: Sequence[str] = (),
+    track: bool = True,
+) -> dict[str, Any]:
+    """A sweep whose every stage is in the store, summarized without Prefect or Dask (as a
+    warm ``ilcirl run`` is recorded): the same folder, ``sweep.json`` (``from_store``) and
+    MLflow runs as :func:`sweep_flow`'s. A stage whose artifact went missing since
+    :func:`all_stored` said so is computed here, in this process."""
+    t0 = time.perf_counter()
+    branches = branch_configs(config_path, scenarios, seeds, overrides)
+    stages = load_stages()
+    store = default_store()
+    tracker = Tracker() if track else None
+    log.info("sweep: %d branches, every stage in the store (no Prefect, no Dask)", len(branches))
+    manifests, sources = [], []
+    for b in branches:
+        m: dict[str, Manifest] = {}
+        src: dict[str, str] = {}
+        for st in stages:
+            up = {u: m[u] for u in st.spec.upstream}
+            run = run_stage(st.spec, b.cfg, up, store=store, progress=False)
+            m[st.spec.name], src[st.spec.name] = run.manifest, run.source
+        manifests.append(m)
+        sources.append(src)
+        _log_branch(log, b, src)
+    seed_list = [int(s) for s in seeds]
+    asked = SweepRecord(str(config_path), list(scenarios), seed_list, list(overrides), t0)
+    return _finish_sweep(asked, branches, manifests, sources, tracker, log, NO_FLOW_RUN, [])
 
 
 def _log_sweep(
     tracker: Tracker,
     branches: Sequence[Branch],
-    futures: Sequence[Mapping[str, Any]],
+    manifests: Sequence[Mapping[str, Manifest]],
+    sources: Sequence[Mapping[str, str]],
     out: Path,
     summary: pd.DataFrame,
     wall: float,
     key: str,
+    flow_run_id: str,
 ) -> str:
-    from prefect.runtime import flow_run
-
     base = branches[0].cfg
     parent = tracker.start_pipeline(
         config=base.model_dump(mode="json"),
         config_hash=base.config_hash(),
-        flow_run_id=flow_run.id,
+        flow_run_id=flow_run_id,
         run_name=f"sweep-{base.name}",
         tags={
             "kind": "sweep",
@@ -406,13 +523,12 @@ def _log_sweep(
         },
     )
     store = default_store()
-    for b, futs in zip(branches, futures, strict=True):
+    for b, m, srcs in zip(branches, manifests, sources, strict=True):
         for name in ("ilc_study", "compare"):
-            f = futs[name]
             tracker.log_stage(
                 parent,
-                f.result(),
-                source=source_of(f.state),
+                m[name],
+                source=srcs[name],
                 store=store,
                 config_hash=b.cfg.config_hash(),
                 tags={"branch": f"{b.scenario}/seed{b.seed}"},

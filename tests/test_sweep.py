@@ -190,6 +190,26 @@ def test_sweep_on_two_dask_workers(
     assert {c.data.tags["branch"] for c in children} == {
         f"{sc}/seed{s}" for sc in scenarios for s in seeds
     }
+    assert res["from_store"] is False
+    # again: every stage is stored, so no Prefect and no Dask; the same summary and record
+    import prefect.flows
+
+    def no_flow(*a: object, **k: object) -> None:
+        raise AssertionError("a fully stored sweep ran its Prefect flow")
+
+    monkeypatch.setattr(prefect.flows.Flow, "__call__", no_flow)
+    again = run_sweep(str(QUICK), scenarios, seeds, overrides=SMALL, workers=2)
+    assert again["from_store"] is True and again["output"] == res["output"]
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "summary.parquet"), summary)
+    facts = json.loads((out / "sweep.json").read_text())
+    assert facts["from_store"] is True
+    assert {s for states in facts["states"].values() for s in states.values()} == {"FromStore"}
+    second = client.get_run(again["mlflow_run_id"])
+    assert second.data.tags["kind"] == "sweep" and second.info.status == "FINISHED"
+    children = client.search_runs(
+        [exp.experiment_id], f"tags.`mlflow.parentRunId` = '{second.info.run_id}'"
+    )
+    assert len(children) == 8
 
 
 @pytest.mark.slow
