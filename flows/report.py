@@ -272,9 +272,9 @@ def build_report(run: str, overrides: list[str] | None = None, out: Path | None 
             len(entries),
             ", ".join(missing),
         )
-    target = out or (get_settings().data_dir / "reports")
-    if target.is_dir() or out is None:
-        target = target / f"{name}.html"
+    target = out
+    if target is None or target.is_dir():  # a folder: the default name in it
+        target = (target or get_settings().data_dir / "reports") / f"{name}.html"
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_text(render_html(title, config, entries, store, experiment_id))
     return target

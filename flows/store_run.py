@@ -121,16 +121,20 @@ def flow_runs_marked_running(prefect_home: Path) -> bool:
     return bool(n)
 
 
-def can_skip_prefect(plan_rows: Sequence[Any]) -> bool:
-    """A run needs no Prefect when it computes nothing, no Prefect server is configured,
-    and no flow run of the temporary server's database waits to be marked crashed."""
+def prefect_unneeded() -> bool:
+    """Whether work that computes nothing may go without Prefect: no Prefect server is
+    configured, and no flow run of the temporary server's database waits to be marked
+    crashed."""
     from tasks.settings import get_settings
 
-    return (
-        all_from_store(plan_rows)
-        and not os.environ.get("PREFECT_API_URL", "").strip()
-        and not flow_runs_marked_running(get_settings().prefect_home)
+    return not os.environ.get("PREFECT_API_URL", "").strip() and not flow_runs_marked_running(
+        get_settings().prefect_home
     )
+
+
+def can_skip_prefect(plan_rows: Sequence[Any]) -> bool:
+    """A run needs no Prefect when it computes nothing and :func:`prefect_unneeded`."""
+    return all_from_store(plan_rows) and prefect_unneeded()
 
 
 def run_from_store(

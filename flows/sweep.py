@@ -32,11 +32,11 @@ from prefect import flow
 from prefect.logging import get_run_logger
 
 from flows.registry import Stage, critical_path_seconds, load_stages, stage_keys
-from flows.store_run import NO_FLOW_RUN, flow_runs_marked_running
+from flows.store_run import NO_FLOW_RUN, prefect_unneeded
 from flows.sweep_grid import Branch, SweepError, branch_configs, scenarios_of, sweep_key
 from flows.sweep_summary import branch_rows, episode_figures, summarize, summary_markdown
+from flows.sweep_workers import run_in_order
 from tasks._prefect import source_of
-from tasks._run import run_stage
 from tasks._stage import default_store
 from tasks.prefect_artifacts import STATE_NAMES
 from tasks.prefect_server import drain_prefect_services_async, prefect_api
@@ -221,13 +221,17 @@ def run_sweep(
     Returns the flow's result: the output folder, the sweep key, the MLflow run id and the
     wall time.
     """
+    t0 = time.perf_counter()
     branches = branch_configs(config_path, scenarios, seeds, overrides)  # fail fast
     if address:
         check_remote(address, track)
     if track:  # an unreachable tracking server fails here, before any compute
         Tracker().check()
     if can_skip_prefect(branches):
-        return sweep_from_store(config_path, scenarios, seeds, overrides, track)
+        asked = SweepRecord(
+            str(config_path), list(scenarios), [int(s) for s in seeds], list(overrides), t0
+        )
+        return sweep_from_store(asked, branches, track)
     local: list[Any] = []
     ahead: list[SharedAhead] = []
 
@@ -442,16 +446,9 @@ def _finish_sweep(
 
 
 def can_skip_prefect(branches: Sequence[Branch]) -> bool:
-    """A sweep needs neither Prefect nor Dask when every stage of every branch is stored,
-    no Prefect server is configured, and no flow run of the temporary server's database
-    waits to be marked crashed (the rule of a warm ``ilcirl run``)."""
-    import os
-
-    return (
-        not os.environ.get("PREFECT_API_URL", "").strip()
-        and not flow_runs_marked_running(get_settings().prefect_home)
-        and all_stored(branches)
-    )
+    """A sweep needs neither Prefect nor Dask when every stage of every branch is stored
+    and :func:`flows.store_run.prefect_unneeded` (the rule of a warm ``ilcirl run``)."""
+    return prefect_unneeded() and all_stored(branches)
 
 
 def all_stored(branches: Sequence[Branch]) -> bool:
@@ -465,36 +462,20 @@ def all_stored(branches: Sequence[Branch]) -> bool:
     return True
 
 
-def sweep_from_store(
-    config_path: str,
-    scenarios: Sequence[str],
-    seeds: Sequence[int],
-    overrides: Sequence[str] = (),
-    track: bool = True,
-) -> dict[str, Any]:
+def sweep_from_store(asked: SweepRecord, branches: Sequence[Branch], track: bool) -> dict[str, Any]:
     """A sweep whose every stage is in the store, summarized without Prefect or Dask (as a
     warm ``ilcirl run`` is recorded): the same folder, ``sweep.json`` (``from_store``) and
     MLflow runs as :func:`sweep_flow`'s. A stage whose artifact went missing since
     :func:`all_stored` said so is computed here, in this process."""
-    t0 = time.perf_counter()
-    branches = branch_configs(config_path, scenarios, seeds, overrides)
-    stages = load_stages()
-    store = default_store()
+    stages, store = load_stages(), default_store()
     tracker = Tracker() if track else None
     log.info("sweep: %d branches, every stage in the store (no Prefect, no Dask)", len(branches))
     manifests, sources = [], []
     for b in branches:
-        m: dict[str, Manifest] = {}
-        src: dict[str, str] = {}
-        for st in stages:
-            up = {u: m[u] for u in st.spec.upstream}
-            run = run_stage(st.spec, b.cfg, up, store=store, progress=False)
-            m[st.spec.name], src[st.spec.name] = run.manifest, run.source
-        manifests.append(m)
-        sources.append(src)
-        _log_branch(log, b, src)
-    seed_list = [int(s) for s in seeds]
-    asked = SweepRecord(str(config_path), list(scenarios), seed_list, list(overrides), t0)
+        runs = run_in_order(b.cfg, stages, store, progress=False)
+        manifests.append({n: r.manifest for n, r in runs.items()})
+        sources.append({n: r.source for n, r in runs.items()})
+        _log_branch(log, b, sources[-1])
     return _finish_sweep(asked, branches, manifests, sources, tracker, log, NO_FLOW_RUN, [])
 
 

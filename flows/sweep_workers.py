@@ -12,8 +12,13 @@ import threading
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from flows.registry import Stage
     from ilcirl_core.config import ExperimentConfig
-    from tasks.store import Manifest
+    from tasks._run import StageRun
+    from tasks.objstore import ObjectStore
+    from tasks.store import ArtifactStore
 
 
 def warm_worker() -> int:
@@ -47,16 +52,28 @@ def compute_shared(
     wait for this computation instead of repeating it).
     """
     from flows.registry import load_stages
-    from tasks._run import run_stage
     from tasks.store_url import open_store
 
-    store = open_store(store_url)
-    manifests: dict[str, Manifest] = {}
-    done: list[dict[str, object]] = []
-    for stage in load_stages(names):
+    runs = run_in_order(cfg, load_stages(names), open_store(store_url))
+    return [
+        {"stage": n, "key": str(r.manifest["key"]), "source": r.source, "seconds": r.seconds}
+        for n, r in runs.items()
+    ]
+
+
+def run_in_order(
+    cfg: ExperimentConfig,
+    stages: Sequence[Stage],
+    store: ArtifactStore | ObjectStore,
+    progress: bool = True,
+) -> dict[str, StageRun]:
+    """Find or compute ``stages`` for ``cfg`` (in order, each after its upstream, which
+    must be among them) outside Prefect; each stage's run by name."""
+    from tasks._run import run_stage
+
+    runs: dict[str, StageRun] = {}
+    for stage in stages:
         spec = stage.spec
-        run = run_stage(spec, cfg, {u: manifests[u] for u in spec.upstream}, store=store)
-        manifests[spec.name] = run.manifest
-        key = str(run.manifest["key"])
-        done.append({"stage": spec.name, "key": key, "source": run.source, "seconds": run.seconds})
-    return done
+        up = {u: runs[u].manifest for u in spec.upstream}
+        runs[spec.name] = run_stage(spec, cfg, up, store=store, progress=progress)
+    return runs

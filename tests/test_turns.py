@@ -55,14 +55,23 @@ def test_a_given_back_worker_goes_to_the_stage_its_result_lets_start() -> None:
     assert order == ["pretrain", "online", "ilc_study"]
 
 
-def test_without_a_newcomer_the_waiting_stage_gets_the_worker_after_the_handoff() -> None:
-    turns, order = Turns(1, settle_s=0.01, handoff_s=0.3), []
+def _waiting_behind_first(
+    turns: Turns, first_cost: float, name: str, cost: float, order: list[str]
+) -> tuple[threading.Thread, threading.Thread, threading.Event]:
+    """``first`` holds the only worker and ``name`` waits for it: both threads, and the
+    event that ends ``first``."""
     first_done, rest = threading.Event(), threading.Event()
     rest.set()
-    first = _stage(turns, "first", 100.0, order, first_done)
+    first = _stage(turns, "first", first_cost, order, first_done)
     _until(lambda: order == ["first"])
-    low = _stage(turns, "low", 1.0, order, rest)
+    waiting = _stage(turns, name, cost, order, rest)
     time.sleep(0.05)
+    return first, waiting, first_done
+
+
+def test_without_a_newcomer_the_waiting_stage_gets_the_worker_after_the_handoff() -> None:
+    turns, order = Turns(1, settle_s=0.01, handoff_s=0.3), []
+    first, low, first_done = _waiting_behind_first(turns, 100.0, "low", 1.0, order)
     first_done.set()
     for t in (first, low):
         t.join(10)
@@ -71,12 +80,7 @@ def test_without_a_newcomer_the_waiting_stage_gets_the_worker_after_the_handoff(
 
 def test_a_more_urgent_waiting_stage_is_not_held_back() -> None:
     turns, order = Turns(1, settle_s=0.01, handoff_s=60.0), []
-    first_done, rest = threading.Event(), threading.Event()
-    rest.set()
-    first = _stage(turns, "first", 1.0, order, first_done)
-    _until(lambda: order == ["first"])
-    urgent = _stage(turns, "urgent", 50.0, order, rest)
-    time.sleep(0.05)
+    first, urgent, first_done = _waiting_behind_first(turns, 1.0, "urgent", 50.0, order)
     first_done.set()
     _until(lambda: order == ["first", "urgent"])  # well before the 60-s handoff
     for t in (first, urgent):
