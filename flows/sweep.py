@@ -109,19 +109,21 @@ class SharedAhead:
         from flows.sweep_workers import compute_shared
 
         self.client = Client(cluster)
-        first = next(iter(self.client.scheduler_info()["workers"]))
+        self.first = next(iter(self.client.scheduler_info()["workers"]))
         self.future = self.client.submit(
-            compute_shared, cfg, store_url, SHARED, workers=[first], pure=False
+            compute_shared, cfg, store_url, SHARED, workers=[self.first], pure=False
         )
 
     def result(self) -> list[dict[str, Any]]:
-        """Wait for the stages; ``[]`` (and a warning) if computing them failed."""
+        """Wait for the stages, then warm the first worker up (:func:`warm_workers`);
+        ``[]`` (and a warning) if computing them failed."""
         try:
             done = self.future.result()
         except Exception as err:
             log.warning("the shared stages failed ahead of the flow (%s); it computes them", err)
             return []
         finally:  # no idle client of ours is connected while the flow runs and the cluster closes
+            warm_workers(self.client, [self.first])
             self.close()
         what = ", ".join(f"{d['stage']} {d['source']} ({d['seconds']:.1f} s)" for d in done)
         log.info("shared stages, on a worker while the Prefect server started: %s", what)
@@ -134,22 +136,34 @@ class SharedAhead:
         self.client.close()
 
 
-def warm_other_workers(cluster: Any) -> None:
-    """Have every worker of ``cluster`` run :func:`flows.sweep_workers.warm_worker` in a
-    background thread.
+def warm_workers(client: Any, workers: list[str] | None = None) -> None:
+    """Have ``workers`` (default: all of ``client``'s cluster) run
+    :func:`flows.sweep_workers.warm_in_background`, without waiting for it.
 
-    Called once the Prefect server is up: while it boots, the server and the first
-    worker's shared stages (:class:`SharedAhead`, which import only what they need) fill
-    both cores; afterwards the workers import torch, SB3 and Prefect's task engine on the
-    core the server no longer needs (a task arriving meanwhile waits for the modules it
-    needs, Python's import locks see to that).
+    Called once the Prefect server is up for the workers not computing the shared
+    stages, and for the first worker once it has computed them (so that no worker
+    imports the stage code in two threads at once): while the server boots, the server
+    and the first worker's shared stages (:class:`SharedAhead`, which import only what
+    they need) fill both cores; afterwards the workers import Prefect's task engine and
+    the stage tasks, then torch, SB3 and CasADi, on the core the server no longer needs.
     """
-    from distributed import Client
-
     from flows.sweep_workers import warm_in_background
 
+    with contextlib.suppress(Exception):  # a worker gone or closing: its tasks import it all
+        client.run(warm_in_background, workers=workers, wait=False)
+
+
+def warm_other_workers(cluster: Any, ahead: SharedAhead | None) -> None:
+    """:func:`warm_workers` for every worker of ``cluster`` but the one computing the
+    shared stages ahead (``ahead``), which :meth:`SharedAhead.result` warms up after."""
+    from distributed import Client
+
     with Client(cluster) as client:
-        client.run(warm_in_background, wait=False)
+        others = [
+            w for w in client.scheduler_info()["workers"] if ahead is None or w != ahead.first
+        ]
+        if others:
+            warm_workers(client, others)
 
 
 class _NoDashboardLink(logging.Filter):
@@ -242,8 +256,8 @@ def run_sweep(
 
     with dask_notes_quiet(local=not address), prefect_api(while_starting=while_prefect_starts):
         try:
-            for cluster in local:
-                warm_other_workers(cluster)
+            for cluster, a in zip(local, ahead, strict=True):
+                warm_other_workers(cluster, a)
             done = [d for a in ahead for d in a.result()]
             scheduler = address or local[0].scheduler_address
             runner = make_task_runner(scheduler, workers)

@@ -22,22 +22,41 @@ if TYPE_CHECKING:
 
 
 def warm_worker() -> int:
-    """Import what a stage task imports before the first one arrives: the stage code
-    (:func:`tasks._pool.warm_imports`: torch, SB3, CasADi), Prefect's task engine and the
-    stage tasks. Returns the process id."""
+    """Import what a stage task imports before the first one arrives: Prefect's task
+    engine and the stage tasks (:func:`warm_task_modules`), then the stage code
+    (:func:`tasks._pool.warm_imports`: torch, SB3, CasADi). Returns the process id."""
+    from tasks._pool import warm_imports
+
+    warm_task_modules()
+    return warm_imports()
+
+
+def warm_task_modules() -> None:
+    """Import what unpickling a stage task imports: Prefect's task engine, ``prefect-dask``
+    and the stage tasks (light: their heavy imports wait for their compute)."""
     import prefect.task_engine  # noqa: F401
     import prefect_dask  # noqa: F401
 
     from flows.registry import load_stages
-    from tasks._pool import warm_imports
 
     load_stages()
-    return warm_imports()
 
 
 async def warm_in_background() -> None:  # a coroutine: client.run need not wait for it
-    """Start :func:`warm_worker` in a background thread of this worker and return."""
-    threading.Thread(target=warm_worker, name="ilcirl-warm-imports", daemon=True).start()
+    """Warm this worker up: :func:`warm_task_modules` here, in the worker's event loop,
+    then torch, SB3 and CasADi (:func:`tasks._pool.warm_imports`) in a background thread.
+
+    The loop is held on purpose for that second: it unpickles each task that arrives,
+    which imports Prefect and the stage tasks, and two threads importing the same
+    modules at once can hand one of them a partially initialized module (Prefect's
+    circular imports did: "cannot import name 'SettingsContext' from partially
+    initialized module 'prefect.context'"). A task arriving meanwhile waits in the
+    loop's queue. The thread imports only what no unpickling needs.
+    """
+    from tasks._pool import warm_imports
+
+    warm_task_modules()
+    threading.Thread(target=warm_imports, name="ilcirl-warm-imports", daemon=True).start()
 
 
 def compute_shared(
