@@ -82,6 +82,9 @@ def test_quick_yaml_has_the_same_physics():
         ("ppo.batch_size=1000", "batch_size=1000 must not exceed n_steps=120, the experience"),
         ("ilc.bathces=3", "'ilc.bathces' = 3: not a field; the fields of 'ilc' are ['P0_off"),
         ("ilcc.batches=3", "'ilcc': not a section; the sections are ['disturbance', 'explo"),
+        # inside the plant section the path is the file's (pydantic adds the kind's tag)
+        ("plant.Vol=2", "'plant.Vol' = 2: not a field; the fields of 'plant' (kind 'batch_re"),
+        ("plant.V=abc", "'plant.V' = 'abc': Input should be a valid number"),
     ],
 )
 def test_bad_values_name_field_value_and_range(override, needle):

@@ -63,7 +63,10 @@ def test_plant_section_is_a_union_discriminated_by_kind():
         match=r"'plant\.kind' = 'fermenter': not a kind; the kinds are 'batch_reactor', 'photo",
     ):
         config_from_dict({"plant": {"kind": "fermenter"}})
-    with pytest.raises(ConfigError, match="Extra inputs are not permitted"):
+    with pytest.raises(
+        ConfigError,
+        match=r"'plant\.T_max' = 300\.0: not a field; the fields of 'plant' \(kind 'pho",
+    ):
         config_from_dict({"plant": {"kind": "photo_production", "T_max": 300.0}})
     with pytest.raises(ConfigError, match=r"I_min=500\.0 must be below I_max=400\.0"):
         load_config(ROOT / "configs" / f"{QUICK}.yaml", ["plant.I_min=500"])

@@ -25,7 +25,8 @@ def _format_errors(err: ValidationError) -> str:
     for e in errors:
         if any(o[: len(e["loc"])] == tuple(e["loc"]) and o != tuple(e["loc"]) for o in locs):
             continue  # a container's error caused by its item's error: the item says it
-        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
+        shown_loc, _ = _section_at(tuple(e["loc"]))
+        loc = ".".join(shown_loc) or "<root>"
         value = e.get("input")
         shown = "" if isinstance(value, dict | list | tuple) else f" = {value!r}"
         msg = e["msg"]
@@ -33,11 +34,13 @@ def _format_errors(err: ValidationError) -> str:
             ctx = e.get("ctx", {})
             loc, shown = f"{loc}.kind", f" = {ctx.get('tag')!r}"
             msg = f"not a kind; the kinds are {ctx.get('expected_tags')}"
-        known = _fields_at(tuple(e["loc"])[:-1]) if e["type"] == "extra_forbidden" else None
-        if known is not None:
-            parent = ".".join(str(p) for p in e["loc"][:-1])
+        parent, model = _section_at(tuple(e["loc"])[:-1])
+        if e["type"] == "extra_forbidden" and model is not None:
+            known = sorted(model.model_fields)
+            kind = model.model_fields.get("kind")
+            of = f"'{'.'.join(parent)}'" + (f" (kind {kind.default!r})" if kind else "")
             msg = (
-                f"not a field; the fields of '{parent}' are {known}"
+                f"not a field; the fields of {of} are {known}"
                 if parent
                 else (f"not a section; the sections are {known}")
             )
@@ -45,23 +48,35 @@ def _format_errors(err: ValidationError) -> str:
     return _one_message(lines)
 
 
-def _fields_at(loc: tuple[Any, ...]) -> list[str] | None:
-    """The field names of the config section at ``loc``; ``None`` where that is not one
-    model (a section of several kinds, a list)."""
-    model: type[BaseModel] = ExperimentConfig
-    for part in loc:
-        field = model.model_fields.get(str(part))
+def _section_at(loc: tuple[Any, ...]) -> tuple[list[str], type[BaseModel] | None]:
+    """The path of ``loc`` as a config file spells it and the model of the section there.
+
+    pydantic puts the tag of a section of several kinds (the plant's ``kind``) into the
+    location of an error inside it (``plant.batch_reactor.x``); it is left out of the path
+    (``plant.x``) and chooses that kind's model. The model is ``None`` where ``loc`` is not
+    one section (a list, a value).
+    """
+    model: type[BaseModel] | None = ExperimentConfig
+    path: list[str] = []
+    parts = list(loc)
+    while parts:
+        part = str(parts.pop(0))
+        path.append(part)
+        field = model.model_fields.get(part) if model is not None else None
         if field is None:
-            return None
+            model = None
+            continue
         models = [
             m
             for m in _members(field.annotation)
             if isinstance(m, type) and issubclass(m, BaseModel)
         ]
-        if len(models) != 1:
-            return None
-        model = models[0]
-    return sorted(model.model_fields)
+        if len(models) > 1 and parts:
+            tags = {m.model_fields["kind"].default: m for m in models if "kind" in m.model_fields}
+            if parts[0] in tags:
+                models = [tags[parts.pop(0)]]
+        model = models[0] if len(models) == 1 else None
+    return path, model
 
 
 def _one_message(lines: list[str]) -> str:
