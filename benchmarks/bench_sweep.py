@@ -16,9 +16,10 @@ Each run also prints where its time went: its head (from the call to the first b
 task's start: the Prefect server's boot, beside the shared ``rto`` and ``ltv``), its branch
 phase (to the last task's end) and its tail (the summary, closing the cluster); the CPU
 seconds of its Dask workers, of the Prefect server and of this process (sampled every
-0.2 s); and how many cores were busy on average. From the 1-worker run it prints the
-ratio a perfect split would give: that run's branch phase halved, its head and tail as
-they are. The task runs' times are read from the benchmark's Prefect database once the
+0.2 s); and how many cores were busy on average. From the 1-worker run it prints two bounds
+on the ratio: a perfect split (that run's branch phase halved, its head and tail as they
+are), and the cores over the cores that run kept busy (its CPU work spread over both
+cores without a gap). The task runs' times are read from the benchmark's Prefect database once the
 pairs are done (one more, untimed start of the server).
 
 Run: ``.venv/bin/python benchmarks/bench_sweep.py [--grid small|quick] [--repeat N]
@@ -229,6 +230,11 @@ def main() -> None:
         print(f"pair {i + 1}: {describe(one, t_one)}")
         print(f"        {describe(two, t_two)}")
         print(f"        a perfect split of the 1-worker run's branch phase: {bounds[-1]:.2f}x")
+        cores = psutil.cpu_count() or 1
+        print(
+            f"        cores / busy cores of the 1-worker run: {cores / one.busy_cores:.2f}x (the"
+            " most any split gives if two workers do no less CPU work than one)"
+        )
     n = len(args.seeds) * len(args.scenarios)
     print(f"grid {args.grid!r} {GRIDS[args.grid]}: {len(args.scenarios)} scenarios x ", end="")
     print(f"{len(args.seeds)} seeds = {n} branches, median of {args.repeat}")
