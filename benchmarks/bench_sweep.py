@@ -18,9 +18,11 @@ phase (to the last task's end) and its tail (the summary, closing the cluster); 
 seconds of its Dask workers, of the Prefect server and of this process (sampled every
 0.2 s); and how many cores were busy on average. From the 1-worker run it prints two bounds
 on the ratio: a perfect split (that run's branch phase halved, its head and tail as they
-are), and the cores over the cores that run kept busy (its CPU work spread over both
-cores without a gap). The task runs' times are read from the benchmark's Prefect database once the
-pairs are done (one more, untimed start of the server).
+are), and the cores over the cores its own processes kept busy (its CPU work spread over
+both cores without a gap; a bound only while the 2-worker run's processes do no less CPU
+work, which the line shows, and while no other load slows the 1-worker run). The task
+runs' times are read from the benchmark's Prefect database once the pairs are done (one
+more, untimed start of the server).
 
 Run: ``.venv/bin/python benchmarks/bench_sweep.py [--grid small|quick] [--repeat N]
 [--seeds 0 1] [--scenarios paper stationary]``
@@ -36,9 +38,11 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import psutil
 
+PAGE = 200  # task runs read from the Prefect API per call
 SMALL = ("ilc.batches=6", "pretrain.episodes=4", "pretrain.bc_batches=4", "online.episodes=8")
 GRIDS: dict[str, tuple[str, ...]] = {"small": SMALL, "quick": ()}
 
@@ -140,22 +144,30 @@ def task_times(runs: list[Run]) -> list[list[tuple[str, float, float]]]:
 
     from tasks.prefect_server import prefect_api
 
+    def every(read: Any, **kw: Any) -> list[Any]:  # the server returns at most a page
+        found: list[Any] = []
+        while page := read(limit=PAGE, offset=len(found), **kw):
+            found += page
+            if len(page) < PAGE:
+                break
+        return found
+
     out = []
     with prefect_api(), get_client(sync_client=True) as client:
-        flows = client.read_flow_runs(sort=FlowRunSort.START_TIME_ASC)
+        flows = every(client.read_flow_runs, sort=FlowRunSort.START_TIME_ASC)
         for run in runs:
             ids = [
                 f.id
                 for f in flows
                 if f.start_time and run.start <= f.start_time.timestamp() <= run.end
             ]
-            tasks = client.read_task_runs(
-                flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=ids))
-            )
+            if not ids:
+                raise SystemExit(f"no flow run of the {run.workers}-worker run in the database")
+            filt = FlowRunFilter(id=FlowRunFilterId(any_=ids))
             out.append(
                 sorted(
                     (t.name, t.start_time.timestamp(), t.end_time.timestamp())
-                    for t in tasks
+                    for t in every(client.read_task_runs, flow_run_filter=filt)
                     if t.start_time and t.end_time
                 )
             )
@@ -230,10 +242,13 @@ def main() -> None:
         print(f"pair {i + 1}: {describe(one, t_one)}")
         print(f"        {describe(two, t_two)}")
         print(f"        a perfect split of the 1-worker run's branch phase: {bounds[-1]:.2f}x")
+        cpu1, cpu2 = (sum(map(sum, r.cpu.values())) for r in (one, two))
         cores = psutil.cpu_count() or 1
         print(
-            f"        cores / busy cores of the 1-worker run: {cores / one.busy_cores:.2f}x (the"
-            " most any split gives if two workers do no less CPU work than one)"
+            f"        CPU of the runs' own processes: {cpu1:.1f} s in {one.wall:.1f} s"
+            f" ({cpu1 / one.wall:.2f} cores) and {cpu2:.1f} s; while two workers do no less"
+            f" CPU work than one, no split beats {cores} / {cpu1 / one.wall:.2f} ="
+            f" {cores * one.wall / cpu1:.2f}x"
         )
     n = len(args.seeds) * len(args.scenarios)
     print(f"grid {args.grid!r} {GRIDS[args.grid]}: {len(args.scenarios)} scenarios x ", end="")

@@ -115,15 +115,15 @@ class SharedAhead:
         )
 
     def result(self) -> list[dict[str, Any]]:
-        """Wait for the stages, then warm the first worker up (:func:`warm_workers`);
-        ``[]`` (and a warning) if computing them failed."""
+        """Wait for the stages, then warm the worker that computed them up
+        (:func:`warm_workers`); ``[]`` (and a warning) if computing them failed."""
         try:
             done = self.future.result()
+            warm_workers(self.client, [self.first])
         except Exception as err:
             log.warning("the shared stages failed ahead of the flow (%s); it computes them", err)
             return []
         finally:  # no idle client of ours is connected while the flow runs and the cluster closes
-            warm_workers(self.client, [self.first])
             self.close()
         what = ", ".join(f"{d['stage']} {d['source']} ({d['seconds']:.1f} s)" for d in done)
         log.info("shared stages, on a worker while the Prefect server started: %s", what)
@@ -136,34 +136,35 @@ class SharedAhead:
         self.client.close()
 
 
-def warm_workers(client: Any, workers: list[str] | None = None) -> None:
-    """Have ``workers`` (default: all of ``client``'s cluster) run
+def warm_workers(client: Any, workers: list[str]) -> None:
+    """Have those of ``workers`` still in ``client``'s cluster run
     :func:`flows.sweep_workers.warm_in_background`, without waiting for it.
 
-    Called once the Prefect server is up for the workers not computing the shared
-    stages, and for the first worker once it has computed them (so that no worker
-    imports the stage code in two threads at once): while the server boots, the server
-    and the first worker's shared stages (:class:`SharedAhead`, which import only what
-    they need) fill both cores; afterwards the workers import Prefect's task engine and
-    the stage tasks, then torch, SB3 and CasADi, on the core the server no longer needs.
+    Called once the Prefect server is up for the workers not computing the shared stages,
+    and for the first worker once it has computed them, so that a worker is warmed only
+    while it runs no task: while the server boots, the server and the first worker's
+    shared stages (:class:`SharedAhead`, which import only what they need) fill both
+    cores; afterwards the workers import Prefect's task engine, the stage tasks, torch,
+    SB3 and CasADi on the core the server no longer needs.
     """
     from flows.sweep_workers import warm_in_background
 
-    with contextlib.suppress(Exception):  # a worker gone or closing: its tasks import it all
-        client.run(warm_in_background, workers=workers, wait=False)
+    present = [w for w in workers if w in client.scheduler_info()["workers"]]
+    if not present:
+        return
+    try:
+        client.run(warm_in_background, workers=present, wait=False)
+    except Exception as err:  # a worker gone meanwhile: its tasks import what they need
+        log.debug("workers %s not warmed up: %s", present, err)
 
 
-def warm_other_workers(cluster: Any, ahead: SharedAhead | None) -> None:
+def warm_other_workers(cluster: Any, ahead: SharedAhead) -> None:
     """:func:`warm_workers` for every worker of ``cluster`` but the one computing the
-    shared stages ahead (``ahead``), which :meth:`SharedAhead.result` warms up after."""
+    shared stages (``ahead``), which :meth:`SharedAhead.result` warms up after."""
     from distributed import Client
 
     with Client(cluster) as client:
-        others = [
-            w for w in client.scheduler_info()["workers"] if ahead is None or w != ahead.first
-        ]
-        if others:
-            warm_workers(client, others)
+        warm_workers(client, [w for w in client.scheduler_info()["workers"] if w != ahead.first])
 
 
 class _NoDashboardLink(logging.Filter):

@@ -8,7 +8,7 @@ loop for a second.
 
 from __future__ import annotations
 
-import threading
+import logging
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -23,40 +23,36 @@ if TYPE_CHECKING:
 
 def warm_worker() -> int:
     """Import what a stage task imports before the first one arrives: Prefect's task
-    engine and the stage tasks (:func:`warm_task_modules`), then the stage code
+    engine, ``prefect-dask`` and the stage tasks, then the stage code
     (:func:`tasks._pool.warm_imports`: torch, SB3, CasADi). Returns the process id."""
-    from tasks._pool import warm_imports
-
-    warm_task_modules()
-    return warm_imports()
-
-
-def warm_task_modules() -> None:
-    """Import what unpickling a stage task imports: Prefect's task engine, ``prefect-dask``
-    and the stage tasks (light: their heavy imports wait for their compute)."""
     import prefect.task_engine  # noqa: F401
     import prefect_dask  # noqa: F401
 
     from flows.registry import load_stages
+    from tasks._pool import warm_imports
 
     load_stages()
+    return warm_imports()
 
 
 async def warm_in_background() -> None:  # a coroutine: client.run need not wait for it
-    """Warm this worker up: :func:`warm_task_modules` here, in the worker's event loop,
-    then torch, SB3 and CasADi (:func:`tasks._pool.warm_imports`) in a background thread.
+    """Run :func:`warm_worker` here, in the worker's event loop, holding it (a few seconds)
+    on purpose.
 
-    The loop is held on purpose for that second: it unpickles each task that arrives,
-    which imports Prefect and the stage tasks, and two threads importing the same
-    modules at once can hand one of them a partially initialized module (Prefect's
-    circular imports did: "cannot import name 'SettingsContext' from partially
-    initialized module 'prefect.context'"). A task arriving meanwhile waits in the
-    loop's queue. The thread imports only what no unpickling needs.
+    The loop unpickles every task that arrives, which imports Prefect and the stage tasks,
+    and a task imports the stage code when it runs: with the imports in a thread of their
+    own, two threads imported the same modules at once, and one got a partially
+    initialized module (Prefect's circular imports did: "cannot import name
+    'SettingsContext' from partially initialized module 'prefect.context'"; torch is
+    known to fail the same way). Holding the loop, nothing else of this worker imports
+    meanwhile: no task arrives (they wait in the scheduler's queue or go to another
+    worker), and the worker is warmed only while it runs none. A failure is only logged:
+    the tasks then import what they need themselves.
     """
-    from tasks._pool import warm_imports
-
-    warm_task_modules()
-    threading.Thread(target=warm_imports, name="ilcirl-warm-imports", daemon=True).start()
+    try:
+        warm_worker()
+    except Exception as err:
+        logging.getLogger("ilcirl.sweep").warning("a worker's warm-up imports failed: %s", err)
 
 
 def compute_shared(

@@ -117,35 +117,26 @@ def test_shared_stages_failing_ahead_of_the_flow_are_only_logged(
     assert "the shared stages failed ahead of the flow" in caplog.text
 
 
-def test_a_workers_warm_up_imports_what_unpickling_a_task_needs_before_it_returns() -> None:
-    """The worker's event loop (which unpickles every task that arrives) imports Prefect's
-    task engine and the stage tasks itself; only torch and the stage code are left to the
-    background thread, so no two threads of a worker import the same modules at once."""
+def test_a_workers_warm_up_imports_everything_in_its_event_loop() -> None:
+    """When the coroutine a worker's event loop runs returns, Prefect's task engine, the
+    stage tasks and the stage code are all imported (by the loop itself, not by a thread
+    still at work): nothing of a worker imports in two threads at once."""
     import subprocess
     import sys
 
     code = (
-        "import asyncio, sys, threading\n"
+        "import asyncio, sys\n"
         "from flows.sweep_workers import warm_in_background\n"
-        "assert 'prefect' not in sys.modules\n"
+        "assert 'prefect' not in sys.modules and 'torch' not in sys.modules\n"
         "asyncio.run(warm_in_background())\n"
-        "now = [m for m in ('prefect.task_engine', 'prefect_dask', 'tasks._prefect', "
-        "'tasks.online') if m in sys.modules]\n"
-        "[t.join() for t in threading.enumerate() if t.name == 'ilcirl-warm-imports']\n"
-        "print(now, 'torch' in sys.modules, 'stable_baselines3' in sys.modules)\n"
+        "print([m for m in ('prefect.task_engine', 'prefect_dask', 'tasks.online', 'torch', "
+        "'stable_baselines3', 'casadi') if m not in sys.modules])\n"
     )
     root = Path(__file__).resolve().parents[1]
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True
     )
-    assert out.stdout.split() == [
-        "['prefect.task_engine',",
-        "'prefect_dask',",
-        "'tasks._prefect',",
-        "'tasks.online']",
-        "True",
-        "True",
-    ], out.stderr
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
 
 
 @pytest.mark.slow

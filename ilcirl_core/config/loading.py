@@ -63,18 +63,9 @@ def _section_at(loc: tuple[Any, ...]) -> tuple[list[str], type[BaseModel] | None
         part = str(parts.pop(0))
         path.append(part)
         field = model.model_fields.get(part) if model is not None else None
-        if field is None:
-            model = None
-            continue
-        models = [
-            m
-            for m in _members(field.annotation)
-            if isinstance(m, type) and issubclass(m, BaseModel)
-        ]
-        if len(models) > 1 and parts:
-            tags = {m.model_fields["kind"].default: m for m in models if "kind" in m.model_fields}
-            if parts[0] in tags:
-                models = [tags[parts.pop(0)]]
+        models = _models(field.annotation) if field is not None else []
+        if len(models) > 1 and parts and _of_kind(models, parts[0]):
+            models = _of_kind(models, parts.pop(0))
         model = models[0] if len(models) == 1 else None
     return path, model
 
@@ -104,11 +95,23 @@ def _accepts_bool(annotation: Any) -> bool:
     return any(m is bool or m is Any for m in _members(annotation))
 
 
+def _models(annotation: Any) -> list[type[BaseModel]]:
+    """The config models among the members of ``annotation``."""
+    return [m for m in _members(annotation) if isinstance(m, type) and issubclass(m, BaseModel)]
+
+
+def _of_kind(models: list[type[BaseModel]], kind: object) -> list[type[BaseModel]]:
+    """Those of ``models`` (the kinds of a section, the plant's) whose ``kind`` is ``kind``."""
+    return [
+        m for m in models if "kind" in m.model_fields and m.model_fields["kind"].default == kind
+    ]
+
+
 def _model_of(annotation: Any, value: dict[str, Any]) -> type[BaseModel] | None:
     """The config model a nested mapping is validated against (by ``kind`` for plants)."""
-    models = [m for m in _members(annotation) if isinstance(m, type) and issubclass(m, BaseModel)]
+    models = _models(annotation)
     if len(models) > 1 and "kind" in value:
-        models = [m for m in models if m.model_fields["kind"].default == value["kind"]] or models
+        models = _of_kind(models, value["kind"]) or models
     return models[0] if models else None
 
 
