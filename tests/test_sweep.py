@@ -100,13 +100,17 @@ def test_summary_statistics_are_over_seeds():
 
 
 def test_shared_stages_failing_ahead_of_the_flow_are_only_logged(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The flow's own tasks compute them again (and fail in Prefect if they fail)."""
+    """The flow's own tasks compute them again (and fail in Prefect if they fail); the
+    worker is not warmed up (its tasks import what they need)."""
     from distributed import LocalCluster
 
+    import flows.sweep
     from flows.sweep import SharedAhead
 
+    warmed: list[list[str]] = []
+    monkeypatch.setattr(flows.sweep, "warm_workers", lambda client, ws: warmed.append(ws))
     (tmp_path / "file").write_text("not a folder")
     cfg = branch_configs(str(QUICK), ["paper"], [0])[0].cfg
     with LocalCluster(n_workers=1, processes=False, dashboard_address=None) as cluster:
@@ -115,6 +119,34 @@ def test_shared_stages_failing_ahead_of_the_flow_are_only_logged(
             assert ahead.result() == []
         ahead.close()
     assert "the shared stages failed ahead of the flow" in caplog.text
+    assert warmed == []
+
+
+def test_the_worker_that_computed_the_shared_stages_is_warmed_up_after_them(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Only that worker, and only once its stages are stored (it ran no task then)."""
+    from distributed import LocalCluster
+
+    import flows.sweep
+    from flows.sweep import SHARED, SharedAhead
+    from tasks.store_url import open_store
+
+    store_url = str(tmp_path / "artifacts")
+    warmed: list[tuple[list[str], list[str]]] = []
+
+    def record(client: object, workers: list[str]) -> None:
+        warmed.append((workers, open_store(store_url).keys("ltv")))
+
+    monkeypatch.setattr(flows.sweep, "warm_workers", record)
+    cfg = branch_configs(str(QUICK), ["paper"], [0])[0].cfg
+    with LocalCluster(n_workers=2, processes=False, dashboard_address=None) as cluster:
+        ahead = SharedAhead(cluster, cfg, store_url)
+        done = ahead.result()
+    assert [d["stage"] for d in done] == list(SHARED)
+    assert len(warmed) == 1
+    workers, ltv_keys = warmed[0]
+    assert workers == [ahead.first] and ltv_keys == [done[-1]["key"]]
 
 
 def test_a_workers_warm_up_imports_everything_in_its_event_loop() -> None:
