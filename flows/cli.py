@@ -32,6 +32,7 @@ from typing import Any
 
 from flows.cli_parser import DEFAULT_CRON, UsageError, build_parser
 from flows.registry import EXPLORATION, PIPELINE
+from tasks.settings import LOG_FORMAT
 
 log = logging.getLogger("ilcirl")
 
@@ -343,9 +344,7 @@ def _exit_now(code: int) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ilcirl`` console script; returns the exit code."""
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
     for noisy in ("httpx", "httpcore", "alembic", "urllib3"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     # MLflow's bar for every artifact it reads back (a run's config, a report's figures)

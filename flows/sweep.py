@@ -40,7 +40,7 @@ from tasks._prefect import source_of
 from tasks._stage import default_store
 from tasks.prefect_artifacts import STATE_NAMES
 from tasks.prefect_server import drain_prefect_services_async, prefect_api
-from tasks.settings import Services, get_settings
+from tasks.settings import Services, get_settings, prefect_console_format
 from tasks.store import Manifest
 from tasks.tracking import Tracker
 
@@ -82,6 +82,7 @@ def _local_cluster_kwargs(workers: int) -> dict[str, Any]:
         "threads_per_worker": 1,
         "processes": True,
         "dashboard_address": None,
+        "env": prefect_console_format(),  # its task runs' lines look like this process's
     }
 
 

@@ -56,6 +56,22 @@ PREFECT_DEFAULTS: dict[str, str] = {
 }
 
 
+#: the console log format of ``ilcirl`` (:func:`flows.cli.main`)
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+def prefect_console_format() -> dict[str, str]:
+    """Prefect's logging settings (environment variables) that make its console lines in
+    another process (a sweep's Dask worker) look like :data:`LOG_FORMAT`'s, milliseconds
+    included as ``logging``'s default ``asctime`` shows them."""
+    fmt = LOG_FORMAT.replace("%(asctime)s", "%(asctime)s,%(msecs)03d")
+    env = {
+        f"PREFECT_LOGGING_FORMATTERS_STANDARD_{key}": fmt
+        for key in ("FORMAT", "FLOW_RUN_FMT", "TASK_RUN_FMT")
+    }
+    return {**env, "PREFECT_LOGGING_FORMATTERS_STANDARD_DATEFMT": "%Y-%m-%d %H:%M:%S"}
+
+
 def _repo_root() -> Path:
     here = Path(__file__).resolve().parent.parent
     if (here / "pyproject.toml").is_file() and (here / "ilcirl_core").is_dir():

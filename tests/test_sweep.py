@@ -362,3 +362,24 @@ def test_handover_compares_the_stored_and_the_last_agent_with_the_informer():
     assert r["handover_stored_continuation", "violations"] == 1.0
     assert r["handover_last_continuation", "mse_ratio"] == pytest.approx(3.0 / 0.6)
     assert r["handover_last_continuation", "cost_excess_pct"] == pytest.approx(10.0)
+
+
+def test_a_local_workers_prefect_lines_look_like_the_cli_s(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The environment a local sweep's workers get makes Prefect's console formatter
+    (loaded from its logging config, as a worker does) write what the CLI's does."""
+    from prefect.logging.configuration import DEFAULT_LOGGING_SETTINGS_PATH, load_logging_config
+    from prefect.logging.formatters import PrefectFormatter
+
+    from flows.sweep import _local_cluster_kwargs
+    from tasks.settings import LOG_FORMAT
+
+    for name, value in _local_cluster_kwargs(2)["env"].items():
+        monkeypatch.setenv(name, value)
+    spec = load_logging_config(DEFAULT_LOGGING_SETTINGS_PATH)["formatters"]["standard"]
+    prefect_style = PrefectFormatter(**{k: v for k, v in spec.items() if k != "()"})
+    for extra in ({}, {"task_run_id": "t", "task_run_name": "rto-v2"}, {"flow_run_id": "f"}):
+        record = logging.LogRecord(
+            "prefect.task_runs", logging.INFO, __file__, 1, "rto", None, None
+        )
+        record.__dict__.update(extra, flow_run_name="sweep")
+        assert prefect_style.format(record) == logging.Formatter(LOG_FORMAT).format(record)
