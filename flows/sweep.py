@@ -168,12 +168,28 @@ def warm_other_workers(cluster: Any, ahead: SharedAhead) -> None:
         warm_workers(client, [w for w in client.scheduler_info()["workers"] if w != ahead.first])
 
 
-class _NoDashboardLink(logging.Filter):
-    """Drop ``prefect-dask``'s note of a dashboard link: a local sweep's cluster has no
-    dashboard (``dashboard_address=None``), though the link is printed all the same."""
+class _DropNote(logging.Filter):
+    """Drop the log records whose message starts with ``prefix``."""
+
+    def __init__(self, prefix: str) -> None:
+        super().__init__()
+        self.prefix = prefix
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return not record.getMessage().startswith("The Dask dashboard is available")
+        return not record.getMessage().startswith(self.prefix)
+
+
+def close_local_cluster(cluster: Any) -> None:
+    """Close a sweep's local cluster without Dask's warning that a worker "still alive
+    after 4.0 seconds" is killed: by then every result and log is in, and a loaded host
+    takes that long to tear down an interpreter that imported torch."""
+    nanny_log = logging.getLogger("distributed.nanny")
+    note = _DropNote("Worker process still alive after")
+    nanny_log.addFilter(note)
+    try:
+        cluster.close()
+    finally:
+        nanny_log.removeFilter(note)
 
 
 @contextlib.contextmanager
@@ -189,7 +205,9 @@ def dask_notes_quiet(local: bool = True) -> Iterator[None]:
 
     dask_log = logging.getLogger("distributed")
     runner_log = logging.getLogger("prefect.task_runner.dask")
-    no_link = _NoDashboardLink()
+    # a local sweep's cluster has no dashboard (dashboard_address=None), though
+    # prefect-dask prints its link all the same
+    no_link = _DropNote("The Dask dashboard is available")
     old = dask_log.level
     dask_log.setLevel(max(old, logging.WARNING))
     if local:
@@ -275,7 +293,7 @@ def run_sweep(
             for a in ahead:
                 a.close()
             for cluster in local:
-                cluster.close()
+                close_local_cluster(cluster)
 
 
 def _submit(

@@ -364,6 +364,27 @@ def test_handover_compares_the_stored_and_the_last_agent_with_the_informer():
     assert r["handover_last_continuation", "cost_excess_pct"] == pytest.approx(10.0)
 
 
+def test_closing_a_local_cluster_drops_only_the_note_of_a_killed_slow_worker(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from flows.sweep import close_local_cluster
+
+    nanny = logging.getLogger("distributed.nanny")
+
+    class Closing:
+        def close(self) -> None:
+            nanny.warning("Worker process still alive after 4.0 seconds, killing")
+            nanny.warning("a real problem")
+
+    caplog.set_level(logging.INFO)
+    close_local_cluster(Closing())
+    nanny.warning("Worker process still alive after 4.0 seconds, killing")  # not closing
+    assert [r.getMessage() for r in caplog.records] == [
+        "a real problem",
+        "Worker process still alive after 4.0 seconds, killing",
+    ]
+
+
 def test_a_local_workers_prefect_lines_look_like_the_cli_s(monkeypatch: pytest.MonkeyPatch) -> None:
     """The environment a local sweep's workers get makes Prefect's console formatter
     (loaded from its logging config, as a worker does) write what the CLI's does."""
