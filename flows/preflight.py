@@ -25,6 +25,7 @@ from flows.registry import (
     resolve_config_path,
 )
 from ilcirl_core.config import ExperimentConfig, load_config
+from tasks._run import progress_mode
 from tasks._stage import default_store
 from tasks._work import seed_workers
 from tasks.prefect_server import check_api
@@ -54,7 +55,8 @@ def preflight(
     Raises
     ------
     ConfigError
-        A config value is invalid (names the field, the value and what is allowed).
+        A config value, ``ILCIRL_WORKERS`` or ``ILCIRL_PROGRESS`` is invalid (names the
+        field, the value and what is allowed).
     StoreWriteError
         The artifact store, Prefect's home or the lock folder cannot be written.
     TrackingError
@@ -65,6 +67,7 @@ def preflight(
     path = resolve_config_path(config)
     cfg = load_config(path, list(overrides))
     seed_workers(cfg)  # ILCIRL_WORKERS is valid
+    progress_mode()  # so is ILCIRL_PROGRESS
     s = get_settings()
     default_store().check_writable()
     _check_folder(s.prefect_home, "Prefect home", "ILCIRL_PREFECT_HOME")

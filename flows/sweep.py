@@ -82,7 +82,8 @@ def _local_cluster_kwargs(workers: int) -> dict[str, Any]:
         "threads_per_worker": 1,
         "processes": True,
         "dashboard_address": None,
-        "env": prefect_console_format(),  # its task runs' lines look like this process's
+        # its task runs' lines look like this process's; progress as log lines, not bars
+        "env": {**prefect_console_format(), "ILCIRL_PROGRESS": "log"},
     }
 
 

@@ -95,8 +95,36 @@ class StageRun:
         return self.source == "store"
 
 
+#: how a stage shows its progress (``ILCIRL_PROGRESS``): a tqdm bar, or a log line every
+#: :data:`LOG_EVERY_S` (what a local sweep's workers do: two processes' bars on one
+#: terminal overwrite each other's lines and the log's)
+PROGRESS_MODES = ("bar", "log")
+LOG_EVERY_S = 10.0
+
+
+def progress_mode() -> str:
+    """``ILCIRL_PROGRESS`` (default ``bar``).
+
+    Raises
+    ------
+    ConfigError
+        If it is set to anything but one of :data:`PROGRESS_MODES`.
+    """
+    import os
+
+    from ilcirl_core.config import ConfigError
+
+    mode = os.environ.get("ILCIRL_PROGRESS", "").strip() or "bar"
+    if mode not in PROGRESS_MODES:
+        raise ConfigError(
+            f"ILCIRL_PROGRESS={mode!r}: not a progress mode; the modes are {PROGRESS_MODES}"
+        )
+    return mode
+
+
 class _Bar:
-    """A ``progress(done, total)`` callback drawing a tqdm bar, created on first call.
+    """A ``progress(done, total)`` callback drawing a tqdm bar, created on first call, or
+    (mode ``log``) logging ``tag: done/total`` at most every :data:`LOG_EVERY_S` seconds.
 
     ``hook`` (if given) is told every call too, bar or not.
     """
@@ -107,14 +135,23 @@ class _Bar:
         enabled: bool,
         hook: ProgressHook | None = None,
         position: int | None = None,
+        tag: str | None = None,
+        mode: str = "bar",
     ) -> None:
         self.label, self.enabled, self.bar, self.hook = label, enabled, None, hook
-        self.position = position
+        self.position, self.tag, self.mode = position, tag or label, mode
+        self._logged = time.monotonic()
 
     def __call__(self, done: int, total: int) -> None:
         if self.hook is not None:
             self.hook(done, total)
         if not self.enabled:
+            return
+        if self.mode == "log":
+            now = time.monotonic()
+            if now - self._logged >= LOG_EVERY_S and done < total:
+                self._logged = now
+                _logger().info("%s: %d/%d (%.0f %%)", self.tag, done, total, 100 * done / total)
             return
         if self.bar is None:
             from tqdm.auto import tqdm
@@ -221,7 +258,8 @@ def run_stage(  # long: its numpydoc docstring
             isolated = isolate and current_pool() is not None
             if isolated:
                 log.info("%s: computing in a stage process", tag)
-            bar = _Bar(spec.name, progress, on_progress, position=bar_position())
+            mode = progress_mode()  # before a bar's line is claimed
+            bar = _Bar(spec.name, progress, on_progress, bar_position(), tag, mode)
             manifest = _compute_and_store(
                 spec, cfg, upstream or {}, store, key, up_keys, bar, isolated
             )

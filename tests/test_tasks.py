@@ -322,3 +322,53 @@ def test_stage_task_runs_carry_the_flow_runs_tags_but_its_liveness_tag(
     assert len(runs) == 2
     for run in runs:
         assert run.tags == ["user-tag"], run.name
+
+
+def _counting(cfg: ExperimentConfig, upstream: object, progress: object) -> StageOutput:
+    for done in range(1, 4):
+        progress(done, 3)  # type: ignore[operator]
+    return StageOutput(tables={"t": pd.DataFrame({"x": [1.0]})})
+
+
+COUNTING = StageSpec(name="counting", version=1, reads=("rto",), compute=_counting)
+
+
+@pytest.mark.parametrize("mode", ["log", "bar"])
+def test_a_stages_progress_is_a_bar_or_log_lines(
+    mode: str,
+    cfg: ExperimentConfig,
+    store: ArtifactStore,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``ILCIRL_PROGRESS=log`` (a local sweep's workers): a log line per interval and no
+    bar, the last step left to the line that says the stage was stored; else a bar."""
+    import logging
+
+    import tasks._run
+    from tasks._run import run_stage
+
+    monkeypatch.setenv("ILCIRL_PROGRESS", mode)
+    monkeypatch.setattr(tasks._run, "LOG_EVERY_S", 0.0)
+    caplog.set_level(logging.INFO)
+    run = run_stage(COUNTING, cfg, {}, store=store)
+    lines = [r.getMessage() for r in caplog.records if "/3 (" in r.getMessage()]
+    err = capsys.readouterr().err
+    tag = f"counting [{run.manifest['key'][:12]}]"
+    if mode == "log":
+        assert lines == [f"{tag}: 1/3 (33 %)", f"{tag}: 2/3 (67 %)"] and "it/s" not in err
+    else:
+        assert lines == [] and "counting: 100%" in err
+
+
+def test_a_bad_progress_mode_is_refused_before_anything_computes(
+    cfg: ExperimentConfig, store: ArtifactStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from ilcirl_core.config import ConfigError
+    from tasks._run import run_stage
+
+    monkeypatch.setenv("ILCIRL_PROGRESS", "bars")
+    with pytest.raises(ConfigError, match=r"ILCIRL_PROGRESS='bars': not a progress mode; the"):
+        run_stage(COUNTING, cfg, {}, store=store)
+    assert store.keys("counting") == []
