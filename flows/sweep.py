@@ -140,7 +140,7 @@ class SharedAhead:
 
 def warm_workers(client: Any, workers: list[str]) -> None:
     """Have those of ``workers`` still in ``client``'s cluster run
-    :func:`flows.sweep_workers.warm_in_background`, without waiting for it.
+    :func:`flows.sweep_workers.warm_in_loop`, without waiting for it.
 
     Called once the Prefect server is up for the workers not computing the shared stages,
     and for the first worker once it has computed them, so that a worker is warmed only
@@ -149,13 +149,13 @@ def warm_workers(client: Any, workers: list[str]) -> None:
     cores; afterwards the workers import Prefect's task engine, the stage tasks, torch,
     SB3 and CasADi on the core the server no longer needs.
     """
-    from flows.sweep_workers import warm_in_background
+    from flows.sweep_workers import warm_in_loop
 
     present = [w for w in workers if w in client.scheduler_info()["workers"]]
     if not present:
         return
     try:
-        client.run(warm_in_background, workers=present, wait=False)
+        client.run(warm_in_loop, workers=present, wait=False)
     except Exception as err:  # a worker gone meanwhile: its tasks import what they need
         log.debug("workers %s not warmed up: %s", present, err)
 

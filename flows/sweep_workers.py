@@ -35,7 +35,7 @@ def warm_worker() -> int:
     return warm_imports()
 
 
-async def warm_in_background() -> None:  # a coroutine: client.run need not wait for it
+async def warm_in_loop() -> None:  # a coroutine: client.run need not wait for it
     """Run :func:`warm_worker` here, in the worker's event loop, holding it (a few seconds)
     on purpose.
 

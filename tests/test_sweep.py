@@ -158,9 +158,9 @@ def test_a_workers_warm_up_imports_everything_in_its_event_loop() -> None:
 
     code = (
         "import asyncio, sys\n"
-        "from flows.sweep_workers import warm_in_background\n"
+        "from flows.sweep_workers import warm_in_loop\n"
         "assert 'prefect' not in sys.modules and 'torch' not in sys.modules\n"
-        "asyncio.run(warm_in_background())\n"
+        "asyncio.run(warm_in_loop())\n"
         "print([m for m in ('prefect.task_engine', 'prefect_dask', 'tasks.online', 'torch', "
         "'stable_baselines3', 'casadi') if m not in sys.modules])\n"
     )
