@@ -92,7 +92,6 @@ class CpuSampler:
     def __enter__(self) -> CpuSampler:
         self._own0 = sum(psutil.Process().cpu_times()[:2])
         self._machine0 = psutil.cpu_times()
-        self._t0 = time.perf_counter()
         self._thread.start()
         return self
 

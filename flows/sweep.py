@@ -89,7 +89,7 @@ def _local_cluster_kwargs(workers: int) -> dict[str, Any]:
 
 def start_local_cluster(workers: int) -> Any:
     """A local Dask cluster of ``workers`` single-thread processes. What they do before
-    their first stage task: :class:`SharedAhead` and :func:`warm_other_workers`."""
+    their first stage task: :class:`SharedAhead` and :func:`warm_workers`."""
     from distributed import LocalCluster
 
     return LocalCluster(**_local_cluster_kwargs(workers))
@@ -131,6 +131,12 @@ class SharedAhead:
         log.info("shared stages, on a worker while the Prefect server started: %s", what)
         return done
 
+    def warm_others(self) -> None:
+        """:func:`warm_workers` for every worker but the one computing the shared stages
+        (which :meth:`result` warms up after them)."""
+        others = [w for w in self.client.scheduler_info()["workers"] if w != self.first]
+        warm_workers(self.client, others)
+
     def close(self) -> None:
         """Let go of the computation (cancelled if still running) and its client; closing
         again does nothing."""
@@ -158,15 +164,6 @@ def warm_workers(client: Any, workers: list[str]) -> None:
         client.run(warm_in_loop, workers=present, wait=False)
     except Exception as err:  # a worker gone meanwhile: its tasks import what they need
         log.debug("workers %s not warmed up: %s", present, err)
-
-
-def warm_other_workers(cluster: Any, ahead: SharedAhead) -> None:
-    """:func:`warm_workers` for every worker of ``cluster`` but the one computing the
-    shared stages (``ahead``), which :meth:`SharedAhead.result` warms up after."""
-    from distributed import Client
-
-    with Client(cluster) as client:
-        warm_workers(client, [w for w in client.scheduler_info()["workers"] if w != ahead.first])
 
 
 class _DropNote(logging.Filter):
@@ -277,8 +274,8 @@ def run_sweep(
 
     with dask_notes_quiet(local=not address), prefect_api(while_starting=while_prefect_starts):
         try:
-            for cluster, a in zip(local, ahead, strict=True):
-                warm_other_workers(cluster, a)
+            for a in ahead:
+                a.warm_others()
             done = [d for a in ahead for d in a.result()]
             scheduler = address or local[0].scheduler_address
             runner = make_task_runner(scheduler, workers)
