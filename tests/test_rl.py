@@ -253,6 +253,26 @@ def test_seeded_training_reproducible_and_reload(cfg, tmp_path):
     np.testing.assert_array_equal(a1, a2)
 
 
+def test_training_writes_nothing_to_the_temporary_directory(cfg, tmp_path, monkeypatch, capsys):
+    """SB3's default logger makes an empty ``SB3-<date>`` folder in the temporary directory
+    at every ``learn``; a new agent, a reloaded one and a verbose one make none, and the
+    verbose one still prints SB3's table."""
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    m = ppo.make_ppo(cfg, TrackEnv(), seed=3)
+    m.learn(80)
+    back = agent_io.load_agent(agent_io.save_agent(m))
+    back.set_env(TrackEnv())
+    back.learn(80)
+    assert capsys.readouterr().out == ""
+    loud = ppo.make_ppo(cfg, TrackEnv(), seed=3, verbose=1)
+    loud.learn(80)
+    assert "total_timesteps" in capsys.readouterr().out
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_numpy_actor_matches_sb3(cfg):
     m = ppo.make_ppo(cfg, TrackEnv(), seed=1)
     m.learn(80)

@@ -16,6 +16,7 @@ The classes a saved agent names by their import path (:class:`TwoGroupPolicy`,
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -26,6 +27,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.logger import HumanOutputFormat, Logger
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
 
@@ -296,7 +298,11 @@ class IlcirlPPO(PPO):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> IlcirlPPO:
-        """SB3's ``learn``, with the imitation targets recorded when the term is on."""
+        """SB3's ``learn``, with the imitation targets recorded when the term is on, and
+        :func:`quiet_logger` unless a logger was set (SB3's own makes an empty folder
+        ``SB3-<date>`` in the temporary directory at every call)."""
+        if not self._custom_logger:
+            self.set_logger(quiet_logger(self.verbose))
         if self.imitation_weight > 0:
             if callback is None:
                 callback = ImitationTargets()
@@ -326,6 +332,12 @@ class IlcirlPPO(PPO):
         if self.log_std_schedule is not None:
             a, b = self.log_std_schedule
             set_log_std(self, a + (b - a) * self.progress_k())
+
+
+def quiet_logger(verbose: int) -> Logger:
+    """An SB3 logger that writes no files: SB3's table on standard output with
+    ``verbose >= 1``, nothing otherwise (values are still recorded)."""
+    return Logger(folder=None, output_formats=[HumanOutputFormat(sys.stdout)] if verbose else [])
 
 
 def make_ppo(
