@@ -95,15 +95,17 @@ class StageRun:
         return self.source == "store"
 
 
-#: how a stage shows its progress (``ILCIRL_PROGRESS``): a tqdm bar, or a log line every
-#: :data:`LOG_EVERY_S` (what a local sweep's workers do: two processes' bars on one
-#: terminal overwrite each other's lines and the log's)
-PROGRESS_MODES = ("bar", "log")
+#: how a stage shows its progress (``ILCIRL_PROGRESS``): a tqdm bar, a log line every
+#: :data:`LOG_EVERY_S` (for output kept in a file, where a bar's redrawn lines pile up; and
+#: what a local sweep's workers do: two processes' bars on one terminal overwrite each
+#: other's lines and the log's), or ``auto``: a bar on a terminal, log lines otherwise
+PROGRESS_MODES = ("auto", "bar", "log")
 LOG_EVERY_S = 10.0
 
 
 def progress_mode() -> str:
-    """``ILCIRL_PROGRESS`` (default ``bar``).
+    """``ILCIRL_PROGRESS`` (default ``auto``) resolved to ``bar`` or ``log``: ``auto`` is a
+    bar when standard error (where tqdm draws) is a terminal.
 
     Raises
     ------
@@ -111,14 +113,18 @@ def progress_mode() -> str:
         If it is set to anything but one of :data:`PROGRESS_MODES`.
     """
     import os
+    import sys
 
     from ilcirl_core.config import ConfigError
 
-    mode = os.environ.get("ILCIRL_PROGRESS", "").strip() or "bar"
+    mode = os.environ.get("ILCIRL_PROGRESS", "").strip() or "auto"
     if mode not in PROGRESS_MODES:
         raise ConfigError(
             f"ILCIRL_PROGRESS={mode!r}: not a progress mode; the modes are {PROGRESS_MODES}"
         )
+    if mode == "auto":
+        tty = sys.stderr is not None and sys.stderr.isatty()
+        return "bar" if tty else "log"
     return mode
 
 

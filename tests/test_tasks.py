@@ -362,6 +362,31 @@ def test_a_stages_progress_is_a_bar_or_log_lines(
         assert lines == [] and "counting: 100%" in err
 
 
+@pytest.mark.parametrize(("tty", "expected"), [(True, "bar"), (False, "log")])
+def test_progress_by_default_is_a_bar_on_a_terminal_and_log_lines_otherwise(
+    tty: bool, expected: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Unset (or ``auto``), a bar where standard error is a terminal, log lines where it is
+    a file or a pipe (a scheduled run's log); ``bar`` and ``log`` are kept as they are."""
+    import io
+    import sys
+
+    from tasks._run import progress_mode
+
+    class Err(io.StringIO):
+        def isatty(self) -> bool:
+            return tty
+
+    monkeypatch.setattr(sys, "stderr", Err())
+    monkeypatch.delenv("ILCIRL_PROGRESS", raising=False)
+    assert progress_mode() == expected
+    monkeypatch.setenv("ILCIRL_PROGRESS", "auto")
+    assert progress_mode() == expected
+    for mode in ("bar", "log"):
+        monkeypatch.setenv("ILCIRL_PROGRESS", mode)
+        assert progress_mode() == mode
+
+
 def test_a_bad_progress_mode_is_refused_before_anything_computes(
     cfg: ExperimentConfig, store: ArtifactStore, monkeypatch: pytest.MonkeyPatch
 ) -> None:
