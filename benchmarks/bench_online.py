@@ -2,18 +2,31 @@
 
 The floor: Table-2 PPO (same networks, n_steps, minibatch, epochs) learning on an env whose
 step costs nothing (4 observations, 1 action, 40 steps). Stage 5 adds the plant, the
-informer (Kalman filter + QP per step), the fusion and the episode bookkeeping; its
-per-step time is measured from its own training wall time (evaluation episodes excluded),
-PPO updates included in both.
+informer (Kalman filter + QP per step), the fusion, the shield, the episode bookkeeping and
+(with the hand-over options of the paper config) the imitation and replay terms of every
+update; its time is measured from its own training wall time (evaluation episodes
+excluded).
 
-Run: ``.venv/bin/python benchmarks/bench_online.py [--episodes K] [--config configs/paper.yaml]``
+The two runs do not update equally often: the floor updates after every ``n_steps`` steps,
+stage 5 stops after its K-th episode, so the last, partial rollout has no update (3 updates
+in 8000 steps at K = 200, against the floor's 4 in 8192). Every PPO update is therefore
+timed on its own, and each run is printed as its rollout time per step plus its update
+time per ``n_steps`` steps: the cost per step of a long run, PPO updates included, which is
+what the ratio compares. The raw per-step times are printed too.
+
+Run: ``.venv/bin/python benchmarks/bench_online.py [--episodes K] [--config configs/paper.yaml]
+[--set KEY=VALUE ...]``
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import statistics
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -22,7 +35,7 @@ import numpy as np
 from ilcirl_core import stages
 from ilcirl_core.config import ExperimentConfig, load_config
 from ilcirl_core.rl import spaces
-from ilcirl_core.rl.ppo import make_ppo
+from ilcirl_core.rl.ppo import IlcirlPPO, make_ppo
 from ilcirl_core.rl.threads import torch_threads, unchecked_distributions
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,51 +62,113 @@ class TrivialEnv(gym.Env[np.ndarray, np.ndarray]):
         return self._obs, -(float(action[0]) ** 2), False, self.t >= self.steps, {}
 
 
-def floor_per_step(cfg: ExperimentConfig, episodes: int) -> float:
-    """Seconds per env step of Table-2 PPO on :class:`TrivialEnv`, updates included."""
+@dataclass
+class Timing:
+    """One training run: wall seconds (evaluation excluded), env steps, and the seconds of
+    each PPO update in it."""
+
+    wall: float
+    steps: int
+    updates: list[float]
+
+    def per_step(self) -> float:
+        """Seconds per step as measured."""
+        return self.wall / self.steps
+
+    def rollout_per_step(self) -> float:
+        """Seconds per step outside the updates."""
+        return (self.wall - sum(self.updates)) / self.steps
+
+    def long_run_per_step(self, n_steps: int) -> float:
+        """Seconds per step with one update every ``n_steps`` steps."""
+        return self.rollout_per_step() + statistics.median(self.updates) / n_steps
+
+
+@contextlib.contextmanager
+def timed_updates() -> Iterator[list[float]]:
+    """The seconds of every ``IlcirlPPO.train`` call (one PPO update) made meanwhile."""
+    found: list[float] = []
+    train = IlcirlPPO.train
+
+    def timed(self: IlcirlPPO) -> None:
+        t0 = time.perf_counter()
+        train(self)
+        found.append(time.perf_counter() - t0)
+
+    IlcirlPPO.train = timed  # type: ignore[method-assign]
+    try:
+        yield found
+    finally:
+        IlcirlPPO.train = train  # type: ignore[method-assign]
+
+
+def floor_run(cfg: ExperimentConfig, episodes: int) -> Timing:
+    """Table-2 PPO on :class:`TrivialEnv` for ``episodes`` episodes."""
     agent = make_ppo(cfg, TrivialEnv(cfg.time.steps), seed=0, log_std_init=-3.0)
     steps = episodes * cfg.time.steps
-    t0 = time.perf_counter()
-    with unchecked_distributions():  # as the stages train (ilcirl_core.rl.threads)
+    with timed_updates() as updates, unchecked_distributions():  # as the stages train
+        t0 = time.perf_counter()
         agent.learn(total_timesteps=steps)
-    return (time.perf_counter() - t0) / steps
+        wall = time.perf_counter() - t0
+    return Timing(wall, int(agent.num_timesteps), updates)
 
 
-def stage5_per_step(cfg: ExperimentConfig, episodes: int) -> tuple[float, float]:
-    """Seconds per env step of stage 5: training only, and with its evaluation episodes."""
+def stage5_run(cfg: ExperimentConfig, episodes: int) -> tuple[Timing, float]:
+    """Stage 5's training, and its wall time with its evaluation episodes."""
     rto = stages.run_rto(cfg)
     ltv = stages.run_ltv(cfg, rto.tables)
     pre = stages.run_pretrain(cfg, rto.tables, ltv.tables)
-    t0 = time.perf_counter()
-    out = stages.run_online(cfg, rto.tables, ltv.tables, pre.blobs, pretrain=pre.tables)
-    total = time.perf_counter() - t0
-    steps = episodes * cfg.time.steps
+    with timed_updates() as updates:
+        t0 = time.perf_counter()
+        out = stages.run_online(cfg, rto.tables, ltv.tables, pre.blobs, pretrain=pre.tables)
+        total = time.perf_counter() - t0
     train = out.metrics[f"ilcirl_wall_s_seed{cfg.online.seeds[0]}"]
-    return train / steps, total / steps
+    return Timing(train, episodes * cfg.time.steps, updates), total
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=str(ROOT / "configs" / "paper.yaml"))
     parser.add_argument("--episodes", type=int, default=200, help="K (default 200)")
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config overrides for both runs, e.g. online.shield=false",
+    )
     args = parser.parse_args()
     overrides = [
         f"online.episodes={args.episodes}",
         "online.seeds=[0]",
         "pretrain.episodes=2",
         "pretrain.bc_batches=5",
+        *args.set,
     ]
     cfg = load_config(args.config, overrides)
     load0 = os.getloadavg()
     with torch_threads(1):
-        floor = floor_per_step(cfg, args.episodes)
-        train, total = stage5_per_step(cfg, args.episodes)
+        floor = floor_run(cfg, args.episodes)
+        stage5, total = stage5_run(cfg, args.episodes)
+    n = cfg.ppo.n_steps
     print(f"machine load (1, 5, 15 min) before: {load0}, after: {os.getloadavg()}")
-    print(f"K = {args.episodes} episodes of {cfg.time.steps} steps, Table-2 PPO")
-    print(f"trivial env + PPO, per step              : {floor * 1e3:8.3f} ms")
-    print(f"stage 5 training, per step               : {train * 1e3:8.3f} ms")
-    print(f"stage 5 with its evaluation, per step    : {total * 1e3:8.3f} ms")
-    print(f"ratio stage 5 training / floor           : {train / floor:8.2f}x")
+    print(f"K = {args.episodes} episodes of {cfg.time.steps} steps, Table-2 PPO (n_steps {n})")
+    for name, run in (("trivial env + PPO", floor), ("stage 5 training", stage5)):
+        print(
+            f"{name:18s}: {run.per_step() * 1e3:6.3f} ms per step as run ({run.steps} steps,"
+            f" {len(run.updates)} updates of {statistics.median(run.updates):.2f} s);"
+            f" rollout {run.rollout_per_step() * 1e3:.3f} ms per step"
+        )
+    print(f"stage 5 with its evaluation, per step as run: {total / stage5.steps * 1e3:.3f} ms")
+    f, s5 = floor.long_run_per_step(n), stage5.long_run_per_step(n)
+    print(f"per step, one update every {n} steps: floor {f * 1e3:.3f}, stage 5 {s5 * 1e3:.3f} ms")
+    print(f"ratio stage 5 / floor                    : {s5 / f:8.2f}x")
+    update = statistics.median(stage5.updates) / statistics.median(floor.updates)
+    print(
+        f"  rollouts alone {stage5.rollout_per_step() / floor.rollout_per_step():.2f}x,"
+        f" an update alone {update:.2f}x,"
+        f" as run {stage5.per_step() / floor.per_step():.2f}x"
+    )
 
 
 if __name__ == "__main__":
