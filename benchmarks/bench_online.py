@@ -5,7 +5,8 @@ step costs nothing (4 observations, 1 action, 40 steps). Stage 5 adds the plant,
 informer (Kalman filter + QP per step), the fusion, the shield, the episode bookkeeping and
 (with the hand-over options of the paper config) the imitation and replay terms of every
 update; its time is measured from its own training wall time (evaluation episodes
-excluded).
+excluded). Its environment is also timed on its own, with the informer's proposal plus
+noise as the action and no PPO between the steps.
 
 The two runs do not update equally often: the floor updates after every ``n_steps`` steps,
 stage 5 stops after its K-th episode, so the last, partial rollout has no update (3 updates
@@ -113,6 +114,30 @@ def floor_run(cfg: ExperimentConfig, episodes: int) -> Timing:
     return Timing(wall, int(agent.num_timesteps), updates)
 
 
+def env_alone_per_step(cfg: ExperimentConfig, episodes: int) -> float:
+    """Seconds per step of stage 5's environment on its own (no PPO in between): the
+    informer's proposal plus a little noise as the action, resets included."""
+    from ilcirl_core.rl.envs import OnlineFusionEnv
+    from ilcirl_core.stages.ltv import context
+
+    rto = stages.run_rto(cfg)
+    plant, model, sim = context(cfg, rto.tables, stages.run_ltv(cfg, rto.tables).tables)
+    env = OnlineFusionEnv(cfg, model, plant, sim, seed=0, K=episodes, teacher=True)
+    rng = np.random.default_rng(0)
+    _, info = env.reset(seed=0)
+    steps = 0
+    t0 = time.perf_counter()
+    for _ in range(episodes):
+        truncated = False
+        while not truncated:
+            raw = spaces.raw_from_input(info["u_ilc_next"], env.u_lb, env.u_ub)
+            raw = raw + 0.01 * rng.standard_normal(raw.shape)
+            _, _, _, truncated, info = env.step(raw.astype(np.float32))
+            steps += 1
+        _, info = env.reset()
+    return (time.perf_counter() - t0) / steps
+
+
 def stage5_run(cfg: ExperimentConfig, episodes: int) -> tuple[Timing, float]:
     """Stage 5's training, and its wall time with its evaluation episodes."""
     rto = stages.run_rto(cfg)
@@ -150,6 +175,7 @@ def main() -> None:
     with torch_threads(1):
         floor = floor_run(cfg, args.episodes)
         stage5, total = stage5_run(cfg, args.episodes)
+        env_alone = env_alone_per_step(cfg, args.episodes)
     n = cfg.ppo.n_steps
     print(f"machine load (1, 5, 15 min) before: {load0}, after: {os.getloadavg()}")
     print(f"K = {args.episodes} episodes of {cfg.time.steps} steps, Table-2 PPO (n_steps {n})")
@@ -160,6 +186,7 @@ def main() -> None:
             f" rollout {run.rollout_per_step() * 1e3:.3f} ms per step"
         )
     print(f"stage 5 with its evaluation, per step as run: {total / stage5.steps * 1e3:.3f} ms")
+    print(f"stage 5's environment alone, per step: {env_alone * 1e3:.3f} ms (no PPO between)")
     f, s5 = floor.long_run_per_step(n), stage5.long_run_per_step(n)
     print(f"per step, one update every {n} steps: floor {f * 1e3:.3f}, stage 5 {s5 * 1e3:.3f} ms")
     print(f"ratio stage 5 / floor                    : {s5 / f:8.2f}x")
