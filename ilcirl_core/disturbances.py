@@ -10,6 +10,9 @@ passed in.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
 from ilcirl_core.config import DisturbanceConfig
@@ -66,19 +69,54 @@ class DisturbanceProcess:
         return d
 
 
+@dataclass(frozen=True)
+class Sensor:
+    """One measurement of Eq. 1 with its white noise: ``x[idx] + σ·ε``, ``ε ~ N(0, I)``.
+
+    The measured entries and the noise's standard deviations are fixed by the plant and the
+    disturbance settings; build them once (:meth:`online`, :meth:`lab`) and :meth:`measure`
+    every step.
+
+    Attributes
+    ----------
+    idx
+        The measured entries of ``x`` (``F`` or ``C`` of Eq. 1 selects them).
+    sigma
+        Standard deviation of the noise per measured entry.
+    """
+
+    idx: np.ndarray
+    sigma: FloatArray
+
+    @classmethod
+    def online(cls, plant: BatchPlant, cfg: DisturbanceConfig) -> Sensor:
+        """The online measurement ``z(t) = F x(t) + m(t)``."""
+        return cls._of(plant.online_outputs, cfg.variance("m"))
+
+    @classmethod
+    def lab(cls, plant: BatchPlant, cfg: DisturbanceConfig) -> Sensor:
+        """The lab measurement at batch end ``y = C x(T_f) + n``."""
+        return cls._of(plant.quality_outputs, cfg.variance("n"))
+
+    @classmethod
+    def _of(cls, outputs: tuple[int, ...], variance: Any) -> Sensor:
+        idx = np.asarray(list(outputs), dtype=np.intp)
+        return cls(idx, np.sqrt(np.broadcast_to(variance, (len(idx),))))
+
+    def measure(self, x: FloatArray, rng: np.random.Generator) -> FloatArray:
+        """The measurement of ``x``, absolute units (one draw of ``len(idx)`` normals)."""
+        return np.asarray(x)[self.idx] + self.sigma * rng.standard_normal(len(self.idx))
+
+
 def measure_online(
     x: FloatArray, plant: BatchPlant, cfg: DisturbanceConfig, rng: np.random.Generator
 ) -> FloatArray:
     """Online measurement ``z(t) = F x(t) + m(t)`` (Eq. 1), absolute units."""
-    idx = list(plant.online_outputs)
-    sigma = np.sqrt(np.broadcast_to(cfg.variance("m"), (len(idx),)))
-    return np.asarray(x)[idx] + sigma * rng.standard_normal(len(idx))
+    return Sensor.online(plant, cfg).measure(x, rng)
 
 
 def measure_lab(
     x_final: FloatArray, plant: BatchPlant, cfg: DisturbanceConfig, rng: np.random.Generator
 ) -> FloatArray:
     """Lab measurement at batch end ``y = C x(T_f) + n`` (Eq. 1), absolute units."""
-    idx = list(plant.quality_outputs)
-    sigma = np.sqrt(np.broadcast_to(cfg.variance("n"), (len(idx),)))
-    return np.asarray(x_final)[idx] + sigma * rng.standard_normal(len(idx))
+    return Sensor.lab(plant, cfg).measure(x_final, rng)

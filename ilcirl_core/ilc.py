@@ -263,14 +263,18 @@ class HierarchicalILC:
         """
         proposal = self.plan[t].copy()
         u = np.atleast_1d(np.asarray(u, float))
-        if self.qp.rows.n == 0 or np.array_equal(u, proposal):
+        rows = self.qp.rows
+        if rows.n == 0 or (u.shape == proposal.shape and bool((u == proposal).all())):
             return u, False
         plan = self.plan.reshape(-1).copy()
         sl = slice(t * self.nu, (t + 1) * self.nu)
         x_hat, u_cur = self.kf.x_hat, self.kf.u_cur
-        safe = self.qp.rows.violation(x_hat, u_cur, plan, t)
         plan[sl] = u
-        if self.qp.rows.violation(x_hat, u_cur, plan, t) > safe + tol:
+        unsafe = rows.violation(x_hat, u_cur, plan, t)
+        if unsafe <= tol:  # the proposal's violation is ≥ 0: u cannot exceed it by more than tol
+            return u, False
+        plan[sl] = proposal
+        if unsafe > rows.violation(x_hat, u_cur, plan, t) + tol:
             return proposal, True
         return u, False
 

@@ -17,7 +17,9 @@ config model and a builder, registered in :mod:`ilcirl_core.plant_registry`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from functools import cached_property
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -119,10 +121,22 @@ class PathConstraints:
         """Number of constraint rows ``n_h``."""
         return len(self.names)
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle the fields alone, not the functions cached from them."""
+        return _fields_state(self)
+
+    @cached_property
+    def _maps(self) -> dict[int, ca.Function]:
+        """``h.map(m)`` per number of states ``m``, built on first use."""
+        return {}
+
     def value(self, X: FloatArray) -> FloatArray:
         """``h`` of each state in ``X`` (``(m, n_x)``), shape ``(m, n_h)``."""
         X = np.atleast_2d(np.asarray(X, float))
-        return np.asarray(self.h.map(X.shape[0])(X.T)).reshape(self.n, X.shape[0]).T
+        m = X.shape[0]
+        if m not in self._maps:
+            self._maps[m] = self.h.map(m)
+        return np.asarray(self._maps[m](X.T)).reshape(self.n, m).T
 
     def jacobian(self, X: FloatArray) -> FloatArray:
         """``∂h/∂x`` at each state in ``X`` (``(m, n_x)``), shape ``(m, n_h, n_x)``."""
@@ -137,6 +151,12 @@ class PathConstraints:
         """Number of (step, row) pairs of ``X`` outside ``[lb, ub]`` by more than ``tol``."""
         H = self.value(X)
         return int(np.sum((H < self.lb - tol) | (H > self.ub + tol)))
+
+
+def _fields_state(obj: Any) -> dict[str, Any]:
+    """The pickled state of a dataclass: its fields (what ``__dict__`` holds before any
+    ``cached_property`` is filled)."""
+    return {f.name: getattr(obj, f.name) for f in fields(obj)}
 
 
 def state_bound_constraints(
@@ -304,11 +324,20 @@ class BatchPlant:
         """Quality output map ``C`` (Eq. 1): selection of the lab-measured states."""
         return np.eye(self.nx)[list(self.quality_outputs)]
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle the fields alone, not the constraints cached from them."""
+        return _fields_state(self)
+
     @property
     def constraints(self) -> PathConstraints:
         """The path constraints: :attr:`path`, or the finite state bounds."""
         if self.path is not None:
             return self.path
+        return self._state_bounds
+
+    @cached_property
+    def _state_bounds(self) -> PathConstraints:
+        """The finite state bounds as path constraints (built on first use)."""
         return state_bound_constraints(self.state_names, self.x_lb, self.x_ub)
 
     @property

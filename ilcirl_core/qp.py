@@ -105,7 +105,7 @@ class PathRows:
             return 0.0
         v = self.value(x_hat, u_cur, u)[t * self.n_h :]
         lo, hi = self.lb[t * self.n_h :], self.ub[t * self.n_h :]
-        return float(np.max(np.maximum(np.maximum(lo - v, v - hi), 0.0)))
+        return float(np.maximum(np.maximum(lo - v, v - hi), 0.0).max())
 
 
 def path_rows(model: LTVModel, plant: BatchPlant) -> PathRows:
@@ -228,6 +228,7 @@ class ILCQP:
         self.k = np.tile(obj.input_weights(nu), N)  # k_i per entry of u
         # the move weight per input, in the plant's input scale: w / scale_i² per entry of u
         self.move_weight = np.tile(float(move_weight) / plant.input_scales**2, N)
+        self._has_move = bool(np.any(self.move_weight))
         self.rho = float(soft_penalty)
         self.rows = path_rows(model, plant)
         self.nc, self.nv = self.rows.n, N * nu + 1
@@ -237,9 +238,11 @@ class ILCQP:
         self.track_weight = float(track_weight)
         self._tr_rows = np.array([i * nx + plant.i_tracked for i in range(N)])
         self._G_tr = model.Psi_u[self._tr_rows] / plant.track_unit
+        # 2 λ/N G_trᵀ, the tracking term's share of g = 2 λ/N G_trᵀ a_tr (and of H)
+        self._G_tr_g = 2.0 * (self.track_weight / N) * self._G_tr.T
         if self.track_weight > 0:
             n = N * nu
-            self.H[:n, :n] += 2.0 * (self.track_weight / N) * self._G_tr.T @ self._G_tr
+            self.H[:n, :n] += self._G_tr_g @ self._G_tr
         self.A = constraint_matrix(self.rows.Psi_h)
         self._u_lb, self._u_ub = np.tile(plant.u_lb, N), np.tile(plant.u_ub, N)
         self._lo, self._hi = self._bound_templates()
@@ -295,7 +298,7 @@ class ILCQP:
         g = self._g
         np.dot(self._GtW2, a, out=g[:n])
         g[:n] += self._Gtc
-        if np.any(self.move_weight):
+        if self._has_move:
             ref = u_cur if u_prev is None else np.asarray(u_prev, float).reshape(-1)
             g[:n] -= 2.0 * self.move_weight * ref
         return g
@@ -373,7 +376,7 @@ class ILCQP:
         g = self._linear_term(a, u_cur, u_prev)
         if self.track_weight > 0:
             a_tr = x_hat[self._tr_rows] / self.plant.track_unit - self._G_tr @ u_cur
-            g[:n] += 2.0 * (self.track_weight / N) * self._G_tr.T @ a_tr
+            g[:n] += self._G_tr_g @ a_tr
         self._qp_bounds(t, base, u_cur, tighten)
         lo, hi = self._lo, self._hi
         z = self.backend.solve(g, lo, hi)

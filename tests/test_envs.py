@@ -440,6 +440,40 @@ def test_shield_keeps_an_unsafe_agent_inside_the_constraints(ctx):
     assert 0 < out[True]["theta_mean"] <= 1  # θ = 1 on the replaced steps only
 
 
+@pytest.mark.parametrize("tol", [0.0, 1e-3, -1e-3])
+def test_the_shield_decides_as_its_definition_says(ctx, tol):
+    """``shield(t, u)`` gives the proposal exactly when the plan with ``u`` at ``t`` violates
+    the path rows by more than ``tol`` over the plan with the proposal (both computed
+    here), else ``u``: it may skip the proposal's check when ``u``'s plan violates nothing,
+    and must not decide otherwise. Random inputs at every step of a batch under a tight
+    band, so that both answers occur (with ``tol < 0`` every input differing from the
+    proposal is replaced)."""
+    from dataclasses import replace
+
+    lb = ctx.plant.x_lb.copy()
+    lb[ctx.plant.i_tracked] = 321.0
+    plant = replace(ctx.plant, x_lb=lb)
+    env = envs.OnlineFusionEnv(ctx.cfg, ctx.model, plant, ctx.sim, seed=3, K=4, theta_episode=4)
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    answers = []
+    for t in range(env.N):
+        inf = env.informer
+        rows, nu = inf.qp.rows, inf.nu
+        for u in rng.uniform(0.0, 10.0, size=(6, nu)):
+            plan = inf.plan.reshape(-1).copy()
+            safe = rows.violation(inf.kf.x_hat, inf.kf.u_cur, plan, t)
+            plan[t * nu : (t + 1) * nu] = u
+            unsafe = rows.violation(inf.kf.x_hat, inf.kf.u_cur, plan, t)
+            got, hit = inf.shield(t, u, tol=tol)
+            expected = unsafe > safe + tol
+            assert hit == expected
+            np.testing.assert_array_equal(got, inf.plan[t] if expected else u)
+            answers.append(hit)
+        env.step(np.array([0.0], np.float32))
+    assert any(answers) and (tol < 0 or not all(answers))  # a negative tol replaces all
+
+
 @pytest.mark.parametrize("kind", ["pretrain", "fusion", "plant"])
 def test_a_non_finite_action_is_refused_at_the_step(ctx, kind):
     """A diverged policy stops at the step that received its NaN, with the step named

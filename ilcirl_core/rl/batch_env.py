@@ -16,7 +16,7 @@ import numpy as np
 
 from ilcirl_core import metrics
 from ilcirl_core.config import ExperimentConfig
-from ilcirl_core.disturbances import DisturbanceProcess, measure_lab, measure_online
+from ilcirl_core.disturbances import DisturbanceProcess, Sensor
 from ilcirl_core.ilc import HierarchicalILC
 from ilcirl_core.ltv import LTVModel
 from ilcirl_core.plant import BatchPlant, FloatArray
@@ -96,6 +96,8 @@ class BatchEnv(gym.Env[np.ndarray, np.ndarray]):
         self.observation_space = self.scaler.space()
         self.action_space = spaces.raw_action_space(plant.nu)
         self.u_lb, self.u_ub = plant.u_lb.astype(float), plant.u_ub.astype(float)
+        self._online_sensor = Sensor.online(plant, cfg.disturbance)  # z = F x + m (Eq. 1)
+        self._lab_sensor = Sensor.lab(plant, cfg.disturbance)  # y = C x(T_f) + n
         self.scale = plant.input_scales
         self.i_tr = plant.i_tracked
         if cfg.online.reward_signal == "measured" and self.i_tr not in plant.online_outputs:
@@ -189,11 +191,11 @@ class BatchEnv(gym.Env[np.ndarray, np.ndarray]):
         informer.apply(t, u)  # Eq. 35: the filter sees the applied input
         self._x = self._plant_step(self._x, u, t)
         t1 = t + 1
-        z = measure_online(self._x, self.model_plant, self.cfg.disturbance, self.noise_rng)
+        z = self._online_sensor.measure(self._x, self.noise_rng)
         if t1 < self.N:
             self._u_ilc = np.asarray(informer.action(t1, z), float)
         else:
-            y = measure_lab(self._x, self.model_plant, self.cfg.disturbance, self.noise_rng)
+            y = self._lab_sensor.measure(self._x, self.noise_rng)
             informer.end_batch(z, y)
             self._u_ilc = np.full(self.model_plant.nu, np.nan)
         x_est = informer.estimate(t1)

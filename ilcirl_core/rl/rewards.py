@@ -102,7 +102,7 @@ def discrete_reward(abs_error: float) -> float:
 def imitation_distance(a_raw_input: Any, u_ilc: Any, scale: Any = 1.0) -> float:
     """``Σ_i |u_ILC,i − a_i| / scale_i`` on the *unclipped* agent input."""
     diff = np.asarray(u_ilc, float) - np.asarray(a_raw_input, float)
-    return float(np.sum(np.abs(diff) / np.asarray(scale, float)))
+    return float((np.abs(diff) / np.asarray(scale, float)).sum())
 
 
 def imitation_reward(

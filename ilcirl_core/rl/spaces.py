@@ -19,7 +19,8 @@ Observation (Section 4.1.4)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from functools import cached_property
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -96,7 +97,20 @@ def filter_features(
     * ``product_free``: the free prediction of the product's deviation at the batch end, in
       the plant's ``product_unit``.
     """
-    N, nx = filt.model.N, filt.model.nx
+    rows, units = feature_rows(t, filt.model.N, filt.model.nx, plant, features, horizon)
+    return features_at(filt, t, rows, units)
+
+
+def feature_rows(
+    t: int, N: int, nx: int, plant: BatchPlant, features: tuple[str, ...], horizon: int
+) -> tuple[np.ndarray, FloatArray]:
+    """The entries of ``x̂`` that :func:`filter_features` reads at step ``t`` and their units.
+
+    Returns
+    -------
+    tuple
+        Rows of the whole-batch estimate (``N n_x``) and, per row, its unit.
+    """
     rows: list[int] = []
     units: list[float] = []
     for f in features:
@@ -108,9 +122,14 @@ def filter_features(
             units.append(plant.product_unit)
         else:
             raise ValueError(f"unknown observation feature {f!r}; allowed: {FEATURES}")
-    if not rows:
+    return np.asarray(rows), np.asarray(units)
+
+
+def features_at(filt: FilterState, t: int, rows: np.ndarray, units: FloatArray) -> FloatArray:
+    """:func:`filter_features` from the rows and units of :func:`feature_rows`."""
+    if not rows.size:
         return np.zeros(0)
-    return free_prediction(filt, t, np.asarray(rows)) / np.asarray(units)
+    return free_prediction(filt, t, rows) / units
 
 
 @dataclass(frozen=True)
@@ -150,27 +169,60 @@ class ObservationScaler:
         b = self.OBS_BOUND
         return gym.spaces.Box(-b, b, shape=(self.dim,), dtype=np.float32)
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle the fields alone, not the arrays cached from them."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @cached_property
+    def _center(self) -> FloatArray:
+        """:attr:`center` as an array."""
+        return np.asarray(self.center)
+
+    @cached_property
+    def _half_range(self) -> FloatArray:
+        """:attr:`half_range` as an array."""
+        return np.asarray(self.half_range)
+
+    @cached_property
+    def _rows(self) -> dict[tuple[int, int, int], tuple[np.ndarray, FloatArray]]:
+        """:func:`feature_rows` per ``(t, N, n_x)``, filled as the steps come."""
+        return {}
+
     def scale_state(self, x: FloatArray) -> FloatArray:
         """``(x − center)/half_range`` for one state or a trajectory (float64)."""
-        return (np.asarray(x, float) - np.asarray(self.center)) / np.asarray(self.half_range)
+        return (np.asarray(x, float) - self._center) / self._half_range
+
+    def _state_part(self, x_est: FloatArray, t: int) -> FloatArray:
+        """The scaled state and, with ``observe_time``, ``t/N`` (float64, not clipped)."""
+        obs = self.scale_state(x_est)
+        if self.observe_time:
+            obs = np.append(obs, t / self.steps)
+        return obs
+
+    def _bounded(self, obs: FloatArray) -> np.ndarray:
+        """``obs`` clipped to ``±OBS_BOUND``, as float32."""
+        return np.clip(obs, -self.OBS_BOUND, self.OBS_BOUND).astype(np.float32)
 
     def __call__(self, x_est: FloatArray, t: int) -> np.ndarray:
         """Observation (float32) of the state estimate ``x_est`` at step ``t`` alone (no
         filter features: for the state-only observation)."""
-        obs = self.scale_state(x_est)
-        if self.observe_time:
-            obs = np.append(obs, t / self.steps)
-        return np.clip(obs, -self.OBS_BOUND, self.OBS_BOUND).astype(np.float32)
+        return self._bounded(self._state_part(x_est, t))
 
     def observe(self, filt: FilterState, t: int) -> np.ndarray:
-        """The observation at step ``t`` from a filter: estimate, time, filter features."""
-        obs = self(filt.estimate(t), t)
+        """The observation at step ``t`` from a filter: estimate, time, filter features.
+
+        Clipped and rounded to float32 once for all parts (the same numbers as each part on
+        its own: float32 → float64 is exact).
+        """
+        obs = self._state_part(filt.estimate(t), t)
         if not self.features:
-            return obs
+            return self._bounded(obs)
         assert self.plant is not None  # checked in __post_init__
-        extra = filter_features(filt, t, self.plant, self.features, self.horizon)
-        extra = np.clip(extra, -self.OBS_BOUND, self.OBS_BOUND)
-        return np.concatenate([obs, extra]).astype(np.float32)
+        key = (t, filt.model.N, filt.model.nx)
+        if key not in self._rows:
+            self._rows[key] = feature_rows(*key, self.plant, self.features, self.horizon)
+        extra = features_at(filt, t, *self._rows[key])
+        return self._bounded(np.concatenate((obs, extra)))
 
 
 def make_scaler(cfg: ExperimentConfig, plant: BatchPlant) -> ObservationScaler:
