@@ -123,7 +123,7 @@ class PathConstraints:
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle the fields alone, not the functions cached from them."""
-        return _fields_state(self)
+        return fields_state(self)
 
     @cached_property
     def _maps(self) -> dict[int, ca.Function]:
@@ -153,7 +153,7 @@ class PathConstraints:
         return int(np.sum((H < self.lb - tol) | (H > self.ub + tol)))
 
 
-def _fields_state(obj: Any) -> dict[str, Any]:
+def fields_state(obj: Any) -> dict[str, Any]:
     """The pickled state of a dataclass: its fields (what ``__dict__`` holds before any
     ``cached_property`` is filled)."""
     return {f.name: getattr(obj, f.name) for f in fields(obj)}
@@ -326,7 +326,7 @@ class BatchPlant:
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle the fields alone, not the constraints cached from them."""
-        return _fields_state(self)
+        return fields_state(self)
 
     @property
     def constraints(self) -> PathConstraints:

@@ -19,7 +19,7 @@ Observation (Section 4.1.4)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, Protocol
 
@@ -28,7 +28,7 @@ import numpy as np
 
 from ilcirl_core.config import ExperimentConfig
 from ilcirl_core.ltv import LTVModel
-from ilcirl_core.plant import BatchPlant, FloatArray
+from ilcirl_core.plant import BatchPlant, FloatArray, fields_state
 
 #: half-width of the Box declared to SB3 (raw units; ±1 is the input range)
 RAW_ACTION_BOUND = 3.0
@@ -171,7 +171,7 @@ class ObservationScaler:
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle the fields alone, not the arrays cached from them."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return fields_state(self)
 
     @cached_property
     def _center(self) -> FloatArray:
