@@ -38,6 +38,7 @@ from ilcirl_core.config import ExperimentConfig, load_config
 from ilcirl_core.rl import spaces
 from ilcirl_core.rl.ppo import IlcirlPPO, make_ppo
 from ilcirl_core.rl.threads import torch_threads, unchecked_distributions
+from ilcirl_core.stages import Tables
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -114,14 +115,13 @@ def floor_run(cfg: ExperimentConfig, episodes: int) -> Timing:
     return Timing(wall, int(agent.num_timesteps), updates)
 
 
-def env_alone_per_step(cfg: ExperimentConfig, episodes: int) -> float:
+def env_alone_per_step(cfg: ExperimentConfig, episodes: int, rto: Tables, ltv: Tables) -> float:
     """Seconds per step of stage 5's environment on its own (no PPO in between): the
     informer's proposal plus a little noise as the action, resets included."""
     from ilcirl_core.rl.envs import OnlineFusionEnv
     from ilcirl_core.stages.ltv import context
 
-    rto = stages.run_rto(cfg)
-    plant, model, sim = context(cfg, rto.tables, stages.run_ltv(cfg, rto.tables).tables)
+    plant, model, sim = context(cfg, rto, ltv)
     env = OnlineFusionEnv(cfg, model, plant, sim, seed=0, K=episodes, teacher=True)
     rng = np.random.default_rng(0)
     _, info = env.reset(seed=0)
@@ -138,14 +138,14 @@ def env_alone_per_step(cfg: ExperimentConfig, episodes: int) -> float:
     return (time.perf_counter() - t0) / steps
 
 
-def stage5_run(cfg: ExperimentConfig, episodes: int) -> tuple[Timing, float]:
+def stage5_run(
+    cfg: ExperimentConfig, episodes: int, rto: Tables, ltv: Tables
+) -> tuple[Timing, float]:
     """Stage 5's training, and its wall time with its evaluation episodes."""
-    rto = stages.run_rto(cfg)
-    ltv = stages.run_ltv(cfg, rto.tables)
-    pre = stages.run_pretrain(cfg, rto.tables, ltv.tables)
+    pre = stages.run_pretrain(cfg, rto, ltv)
     with timed_updates() as updates:
         t0 = time.perf_counter()
-        out = stages.run_online(cfg, rto.tables, ltv.tables, pre.blobs, pretrain=pre.tables)
+        out = stages.run_online(cfg, rto, ltv, pre.blobs, pretrain=pre.tables)
         total = time.perf_counter() - t0
     train = out.metrics[f"ilcirl_wall_s_seed{cfg.online.seeds[0]}"]
     return Timing(train, episodes * cfg.time.steps, updates), total
@@ -174,8 +174,10 @@ def main() -> None:
     load0 = os.getloadavg()
     with torch_threads(1):
         floor = floor_run(cfg, args.episodes)
-        stage5, total = stage5_run(cfg, args.episodes)
-        env_alone = env_alone_per_step(cfg, args.episodes)
+        rto = stages.run_rto(cfg).tables
+        ltv = stages.run_ltv(cfg, rto).tables
+        stage5, total = stage5_run(cfg, args.episodes, rto, ltv)
+        env_alone = env_alone_per_step(cfg, args.episodes, rto, ltv)
     n = cfg.ppo.n_steps
     print(f"machine load (1, 5, 15 min) before: {load0}, after: {os.getloadavg()}")
     print(f"K = {args.episodes} episodes of {cfg.time.steps} steps, Table-2 PPO (n_steps {n})")

@@ -69,7 +69,7 @@ class DisturbanceProcess:
         return d
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Sensor:
     """One measurement of Eq. 1 with its white noise: ``x[idx] + σ·ε``, ``ε ~ N(0, I)``.
 
@@ -103,9 +103,13 @@ class Sensor:
         idx = np.asarray(list(outputs), dtype=np.intp)
         return cls(idx, np.sqrt(np.broadcast_to(variance, (len(idx),))))
 
+    def reading(self, x: FloatArray, eps: FloatArray) -> FloatArray:
+        """The measurement of ``x`` with the standard-normal noise ``eps``, absolute units."""
+        return np.asarray(x)[self.idx] + self.sigma * eps
+
     def measure(self, x: FloatArray, rng: np.random.Generator) -> FloatArray:
         """The measurement of ``x``, absolute units (one draw of ``len(idx)`` normals)."""
-        return np.asarray(x)[self.idx] + self.sigma * rng.standard_normal(len(self.idx))
+        return self.reading(x, rng.standard_normal(len(self.idx)))
 
 
 def measure_online(

@@ -16,7 +16,7 @@ import pandas as pd
 
 from ilcirl_core import metrics as M
 from ilcirl_core.config import DisturbanceConfig, ExperimentConfig
-from ilcirl_core.disturbances import DisturbanceProcess
+from ilcirl_core.disturbances import DisturbanceProcess, Sensor
 from ilcirl_core.ilc import HierarchicalILC
 from ilcirl_core.ltv import LTVModel
 from ilcirl_core.plant import BatchPlant, FloatArray
@@ -125,9 +125,7 @@ def run_batch(
     if controller is None and u_open_loop is None:
         raise ValueError("run_batch needs a controller or open-loop inputs")
     N = d.shape[0]
-    on, qu = list(plant.online_outputs), list(plant.quality_outputs)
-    sm = np.sqrt(np.broadcast_to(noise.variance("m"), (len(on),)))
-    sn = np.sqrt(np.broadcast_to(noise.variance("n"), (len(qu),)))
+    online, lab = Sensor.online(plant, noise), Sensor.lab(plant, noise)  # Eq. 1
     X = np.zeros((N + 1, plant.nx))
     U = np.zeros((N, plant.nu))
     X[0] = plant.x0
@@ -140,9 +138,9 @@ def run_batch(
             u = np.asarray(controller(t, z), float)
         U[t] = np.clip(u, plant.u_lb, plant.u_ub)
         X[t + 1] = sim.step(X[t], U[t], d[t])
-        z = X[t + 1, on] + sm * m[t]
+        z = online.reading(X[t + 1], m[t])
     if on_end is not None and z is not None:
-        on_end(z, X[N, qu] + sn * n)
+        on_end(z, lab.reading(X[N], n))
     return X, U
 
 
