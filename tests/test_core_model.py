@@ -85,6 +85,9 @@ def test_quick_yaml_has_the_same_physics():
         # inside the plant section the path is the file's (pydantic adds the kind's tag)
         ("plant.Vol=2", "'plant.Vol' = 2: not a field; the fields of 'plant' (kind 'batch_re"),
         ("plant.V=abc", "'plant.V' = 'abc': Input should be a valid number"),
+        # the stages group rows by seed: a repeated one would merge two runs into one group
+        ("online.seeds=[3, 0, 3]", "'online.seeds': Value error, [3] given more than once"),
+        ("exploration.log_stds=[-1, -1.0]", "[-1.0] given more than once"),
     ],
 )
 def test_bad_values_name_field_value_and_range(override, needle):
@@ -100,6 +103,21 @@ def test_override_parsing_and_missing_file(tmp_path):
         load_config(tmp_path / "nope.yaml")
     with pytest.raises(ConfigError, match="not of the form"):
         load_config(ROOT / "configs" / "quick.yaml", ["ilc.batches"])
+
+
+def test_a_key_given_twice_is_refused_and_a_missing_config_names_the_shipped_ones(tmp_path):
+    twice = tmp_path / "twice.yaml"
+    twice.write_text("ilc: {batches: 5, mode: b2b}\ntime: {steps: 40}\nilc: {batches: 3}\n")
+    with pytest.raises(ConfigError, match=r"the key 'ilc' is given twice \(first on line 1\)"):
+        load_config(twice)
+    nested = tmp_path / "nested.yaml"
+    nested.write_text("ilc:\n  batches: 5\n  batches: 3\n")
+    with pytest.raises(ConfigError, match="the key 'batches' is given twice"):
+        load_config(nested)
+    with pytest.raises(ConfigError, match=r"did you mean .*configs/quick.yaml'\?"):
+        load_config(tmp_path / "quick")
+    with pytest.raises(ConfigError, match=r"the configs shipped are \[.*'paper.yaml'"):
+        load_config(tmp_path / "nope.yaml")
 
 
 def test_config_is_frozen_and_hash_tracks_values():

@@ -17,6 +17,9 @@ from pydantic import BaseModel, ValidationError
 from ilcirl_core.config.experiment import ExperimentConfig
 from ilcirl_core.config.sections import ConfigError
 
+#: the configs shipped with the repository (``configs/``), named when a path is missing
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+
 
 def _format_errors(err: ValidationError) -> str:
     errors = err.errors()
@@ -169,6 +172,37 @@ def _raw_problems(value: Any, annotation: Any, path: str) -> list[str]:
     return []
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a key given twice in one mapping (PyYAML keeps the
+    last one silently, so a section written twice would lose the first one's settings)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: dict[Any, yaml.Mark] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while reading a mapping",
+                    node.start_mark,
+                    f"the key {key!r} is given twice (first on line {seen[key].line + 1}); "
+                    "give each key once",
+                    key_node.start_mark,
+                )
+            seen[key] = key_node.start_mark
+        return super().construct_mapping(node, deep=deep)
+
+
+def _missing_file(p: Path) -> ConfigError:
+    """The error for a config path that does not exist, naming the configs that do."""
+    shipped = sorted(CONFIG_DIR.glob("*.yaml")) if CONFIG_DIR.is_dir() else []
+    hint = ""
+    if shipped:
+        near = CONFIG_DIR / (p.name if p.suffix else f"{p.name}.yaml")
+        hint = f"; did you mean {str(near)!r}?" if near.is_file() else ""
+        hint += f" (the configs shipped are {[f.name for f in shipped]} in {str(CONFIG_DIR)!r})"
+    return ConfigError(f"config file {str(p)!r} does not exist{hint}")
+
+
 def _parse_scalar(item: str, text: str) -> Any:
     try:
         return yaml.safe_load(text) if text.strip() else ""
@@ -237,7 +271,7 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     if p.is_dir():
         raise ConfigError(f"config file {str(p)!r} is a directory; give a YAML file")
     if not p.is_file():
-        raise ConfigError(f"config file {str(p)!r} does not exist")
+        raise _missing_file(p)
     try:
         text = p.read_bytes().decode("utf-8")
     except UnicodeDecodeError as err:
@@ -248,7 +282,7 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     except OSError as err:
         raise ConfigError(f"config file {str(p)!r} cannot be read: {err.strerror}") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # safe_load, repeated keys refused
     except yaml.YAMLError as err:
         raise ConfigError(f"config file {str(p)!r} is not valid YAML: {err}") from None
     if data is None:

@@ -4,11 +4,22 @@ exploration study."""
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Literal, TypeVar
 
-from pydantic import Field, model_validator
+from pydantic import AfterValidator, Field, model_validator
 
 from ilcirl_core.config.sections import _Frozen
+
+_V = TypeVar("_V")
+
+
+def _distinct(values: tuple[_V, ...]) -> tuple[_V, ...]:
+    """Reject a value given twice: the stages group their rows by it, so a repeat would
+    merge two copies of one run into one group."""
+    twice = sorted({v for v in values if values.count(v) > 1})
+    if twice:
+        raise ValueError(f"{twice} given more than once; give each value once")
+    return values
 
 
 class PPOConfig(_Frozen):
@@ -128,9 +139,9 @@ class OnlineConfig(_Frozen):
     baseline_tracking_weight: float = Field(
         1.0, ge=0, description="weight of -(T - T_ref)^2 in the PPO baseline reward"
     )
-    seeds: tuple[Annotated[int, Field(ge=0, lt=2**31)], ...] = Field(
-        (0,), min_length=1, max_length=100, description="seeds of stages 5-6"
-    )
+    seeds: Annotated[
+        tuple[Annotated[int, Field(ge=0, lt=2**31)], ...], AfterValidator(_distinct)
+    ] = Field((0,), min_length=1, max_length=100, description="seeds of stages 5-6 (distinct)")
     reward_signal: Literal["estimate", "measured", "true"] = Field(
         "estimate",
         description="T in Table 3: Kalman estimate (Eq. 45's x_hat), noisy measurement or true",
@@ -184,7 +195,9 @@ class OnlineConfig(_Frozen):
 class ExplorationConfig(_Frozen):
     """The exploration study over the post-pretraining policy log-std."""
 
-    log_stds: tuple[Annotated[float, Field(ge=-20, le=2)], ...] = Field(
+    log_stds: Annotated[
+        tuple[Annotated[float, Field(ge=-20, le=2)], ...], AfterValidator(_distinct)
+    ] = Field(
         (-3.0, -2.0, -1.0, 0.0),
         min_length=1,
         max_length=50,
