@@ -114,7 +114,7 @@ def _print_where(result: dict[str, Any], t0: float) -> None:
 def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | None) -> int:
     """``run`` and ``explore``: check, print the plan, then run the pipeline flow."""
     from flows.preflight import preflight, print_plan
-    from flows.registry import check_upstream_stored, load_stages, plan
+    from flows.registry import check_upstream_stored, load_stages, plan, upstream_map
     from flows.store_run import can_skip_prefect, run_from_store
     from tasks._stage import default_store
     from tasks.tracking import Tracker
@@ -122,7 +122,7 @@ def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | Non
     t0 = time.perf_counter()
     path, cfg = preflight(args.config, args.overrides, track=False)
     stages = load_stages(names)
-    actions = plan(list(names), **flags)
+    actions = plan(list(names), **flags, upstream=upstream_map(stages))
     rows = print_plan(stages, cfg, actions)
     check_upstream_stored(stages, rows, default_store())
     if can_skip_prefect(rows):
@@ -155,10 +155,11 @@ def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | Non
 def _prestart_stage_pool(stages: Sequence[Any], rows: Sequence[Any]) -> None:
     """Start the stage processes while Prefect's server starts, if stages will run side by
     side (the flow takes them; :func:`tasks._pool.prestart`)."""
+    from flows.registry import upstream_map
     from tasks._pool import prestart, side_by_side
 
     computing = [r.name for r in rows if r.outcome in ("compute", "recompute")]
-    _, workers = side_by_side(computing, {s.spec.name: s.spec.upstream for s in stages})
+    _, workers = side_by_side(computing, upstream_map(stages))
     if workers > 1:
         prestart(workers)
 

@@ -50,7 +50,9 @@ def _add_run_commands(sub: Any) -> None:
     )
     _add_config_args(p)
     p.add_argument("--only", choices=PIPELINE, help="run only this stage (upstream must be stored)")
-    p.add_argument("--refresh", choices=PIPELINE, help="recompute this stage and all after it")
+    p.add_argument(
+        "--refresh", choices=PIPELINE, help="recompute this stage and the stages that depend on it"
+    )
     p.add_argument("--until", choices=PIPELINE, help="stop after this stage")
 
     p = sub.add_parser(
@@ -69,7 +71,11 @@ def _add_run_commands(sub: Any) -> None:
         "pretraining), reporting training-time and deterministic agent-alone errors for each.",
     )
     _add_config_args(p)
-    p.add_argument("--refresh", choices=EXPLORATION, help="recompute this stage and all after it")
+    p.add_argument(
+        "--refresh",
+        choices=EXPLORATION,
+        help="recompute this stage and the stages that depend on it",
+    )
 
 
 def _add_service_commands(sub: Any) -> None:

@@ -28,6 +28,7 @@ from flows.registry import (
     plan,
     resolve_config_path,
     stage_keys,
+    upstream_map,
 )
 from flows.store_run import finish_pipeline, start_parent
 from ilcirl_core.config import ExperimentConfig, load_config
@@ -68,6 +69,14 @@ def _run_one_stage(
     return manifest, row
 
 
+#: the plan's actions as the flow's log says them (``run`` takes a stored artifact if any)
+_ACTION_WORDS: dict[str, str] = {
+    "run": "from the store or computed",
+    "refresh": "recomputed",
+    "skip": "skipped",
+}
+
+
 def _check_upstream(st: Stage, have: Mapping[str, object]) -> None:
     missing = [u for u in st.spec.upstream if have.get(u) is None]
     if missing:  # an artifact gone since the plan was checked
@@ -91,7 +100,7 @@ def _side_by_side(
             and store.lookup(st.spec.name, keys[st.spec.name]).status != "hit"
         )
     ]
-    return side_by_side(computing, {st.spec.name: st.spec.upstream for st in stages})
+    return side_by_side(computing, upstream_map(stages))
 
 
 def _run_side_by_side(
@@ -176,12 +185,14 @@ def pipeline(  # long: its docstring; the flow is one sequence of stages
     logger = get_run_logger()
     cfg = load_config(resolve_config_path(config_path), list(overrides or []))
     stages = load_stages(tuple(stage_names) if stage_names else PIPELINE)
-    actions = plan([s.spec.name for s in stages], only, refresh, until)
+    actions = plan(
+        [s.spec.name for s in stages], only, refresh, until, upstream=upstream_map(stages)
+    )
     keys = stage_keys(stages, cfg)
     store = default_store()
     tracker = Tracker()
     tracker.check()
-    plan_text = ", ".join(f"{n}={a}" for n, a in actions.items())
+    plan_text = ", ".join(f"{n}: {_ACTION_WORDS[a]}" for n, a in actions.items())
     logger.info("pipeline for config %r (hash %s): %s", cfg.name, cfg.config_hash(), plan_text)
     parent = start_parent(tracker, cfg, config_path, flow_run.id)
     manifests: dict[str, Manifest | None] = {}
@@ -189,7 +200,11 @@ def pipeline(  # long: its docstring; the flow is one sequence of stages
     side, workers = _side_by_side(stages, actions, keys, store)
     try:
         if workers > 1:
-            logger.info("computing %s side by side in %d processes", sorted(side), workers)
+            logger.info(
+                "computing %s side by side in %d processes",
+                [n for n in actions if n in side],  # in the pipeline's order
+                workers,
+            )
             with stage_pool(workers) as pool:
                 pool.priorities = critical_path_seconds(stages, cfg, store, side)
                 try:

@@ -12,7 +12,7 @@ that will compute.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -99,7 +99,23 @@ def critical_path_seconds(
 
     names = [st.spec.name for st in stages if among is None or st.spec.name in among]
     seconds = {st.spec.name: estimate_seconds(st.spec, cfg, store)[0] for st in stages}
-    return critical_paths(names, {st.spec.name: st.spec.upstream for st in stages}, seconds)
+    return critical_paths(names, upstream_map(stages), seconds)
+
+
+def upstream_map(stages: Sequence[Stage]) -> dict[str, tuple[str, ...]]:
+    """Each stage's name and the names of the stages whose artifacts it reads."""
+    return {st.spec.name: tuple(st.spec.upstream) for st in stages}
+
+
+def downstream_of(name: str, upstream: Mapping[str, Sequence[str]]) -> set[str]:
+    """``name`` and every stage that reads its artifacts, directly or through others."""
+    found = {name}
+    grew = True
+    while grew:
+        more = {s for s, ups in upstream.items() if found.intersection(ups)} - found
+        found |= more
+        grew = bool(more)
+    return found
 
 
 def plan(
@@ -107,12 +123,15 @@ def plan(
     only: str | None = None,
     refresh: str | None = None,
     until: str | None = None,
+    *,
+    upstream: Mapping[str, Sequence[str]] | None = None,
 ) -> dict[str, Action]:
     """What each stage does: ``run`` (cache allowed), ``refresh`` (recompute) or ``skip``.
 
     ``only`` runs that one stage (the others are looked up, never computed); ``refresh``
-    recomputes that stage and every stage after it; ``until`` stops after that stage (the
-    later ones are skipped).
+    recomputes that stage and every stage that depends on it (:func:`downstream_of` over
+    ``upstream``, each stage's upstream stages; without it, every stage listed after it);
+    ``until`` stops after that stage in the order of ``names`` (the later ones are skipped).
 
     Raises
     ------
@@ -125,7 +144,12 @@ def plan(
     for flag, value in (("--only", only), ("--refresh", refresh), ("--until", until)):
         if value is not None and value not in names:
             raise PipelineError(f"{flag} {value!r} is not a stage; stages are {names}")
-    first_refresh = names.index(refresh) if refresh is not None else len(names)
+    if refresh is None:
+        recomputed: set[str] = set()
+    elif upstream is None:
+        recomputed = set(names[names.index(refresh) :])
+    else:
+        recomputed = downstream_of(refresh, upstream)
     last = names.index(until) if until is not None else len(names) - 1
     if only is not None and names.index(only) > last:
         raise PipelineError(
@@ -137,12 +161,12 @@ def plan(
         if (only is not None and name != only) or i > last:
             actions[name] = "skip"
         else:
-            actions[name] = "refresh" if i >= first_refresh else "run"
+            actions[name] = "refresh" if name in recomputed else "run"
     if refresh is not None and "refresh" not in actions.values():
         limit = f"--only {only!r}" if only is not None else f"--until {until!r}"
         raise PipelineError(
-            f"--refresh {refresh!r} with {limit}: no stage from {refresh} on would run, so "
-            "nothing would be recomputed"
+            f"--refresh {refresh!r} with {limit}: neither {refresh} nor a stage that depends "
+            "on it would run, so nothing would be recomputed"
         )
     return actions
 

@@ -12,7 +12,7 @@ import pytest
 
 from flows.cli import build_deployment
 from flows.pipeline import pipeline
-from flows.registry import PIPELINE, PipelineError, plan
+from flows.registry import PIPELINE, PipelineError, load_stages, plan, upstream_map
 from ilcirl_core.config import load_config
 from tasks._stage import default_store
 from tasks.settings import Settings, get_settings
@@ -61,11 +61,34 @@ def test_plan_only_and_refresh() -> None:
     # flags that leave nothing to do, or a refresh that recomputes nothing, are refused
     with pytest.raises(PipelineError, match="--only 'c' with --until 'b': c comes after b"):
         plan(names, only="c", until="b")
-    with pytest.raises(PipelineError, match="--refresh 'c' with --until 'b': no stage from c"):
+    with pytest.raises(PipelineError, match="--refresh 'c' with --until 'b': neither c nor"):
         plan(names, refresh="c", until="b")
-    with pytest.raises(PipelineError, match="--refresh 'b' with --only 'a': no stage from b"):
+    with pytest.raises(PipelineError, match="--refresh 'b' with --only 'a': neither b nor"):
         plan(names, only="a", refresh="b")
     assert plan(names, only="b", until="b") == {"a": "skip", "b": "run", "c": "skip"}
+
+
+def test_refresh_recomputes_the_stage_and_what_depends_on_it() -> None:
+    """Over the pipeline's own graph: a stage nothing reads is recomputed alone; one the
+    RL stages read takes them along, and never a stage beside it."""
+    graph = upstream_map(load_stages(PIPELINE))
+    recomputed = {
+        name: sorted(
+            n
+            for n, a in plan(list(PIPELINE), refresh=name, upstream=graph).items()
+            if a == "refresh"
+        )
+        for name in PIPELINE
+    }
+    assert recomputed["ilc_study"] == ["ilc_study"]
+    assert recomputed["baseline"] == ["baseline", "compare"]
+    assert recomputed["pretrain"] == ["compare", "online", "pretrain"]
+    assert recomputed["online"] == ["compare", "online"]
+    assert recomputed["rto"] == sorted(PIPELINE)  # everything reads rto, directly or not
+    for name, stages in recomputed.items():  # each one recomputed reads one recomputed
+        assert all(set(graph[s]) & set(stages) for s in stages if s != name)
+        rest = set(PIPELINE) - set(stages)  # and none left reads one
+        assert not any(set(graph[s]) & set(stages) for s in rest)
 
 
 @pytest.mark.flow
