@@ -40,6 +40,32 @@ __all__ = ["build_deployment", "build_parser", "main"]
 
 
 # ------------------------------------------------------------------------------ helpers
+def cron_schedule(cron: str, timezone: str | None = None) -> Any:
+    """Prefect's ``Cron`` schedule of ``cron`` in ``timezone`` (UTC if None).
+
+    Raises
+    ------
+    UsageError
+        If ``cron`` is not a cron expression or ``timezone`` not an IANA timezone name.
+    """
+    import zoneinfo
+
+    from prefect.schedules import Cron
+
+    if timezone is not None:
+        try:
+            zoneinfo.ZoneInfo(timezone)
+        except (zoneinfo.ZoneInfoNotFoundError, ValueError):
+            raise UsageError(
+                f"--timezone {timezone!r} is not an IANA timezone name (e.g. 'UTC', "
+                "'Europe/Berlin', 'America/New_York')"
+            ) from None
+    try:
+        return Cron(cron, timezone=timezone) if timezone else Cron(cron)
+    except Exception as err:
+        raise UsageError(f"--cron {cron!r} is not a valid cron expression: {err}") from None
+
+
 def build_deployment(
     config: str | Path,
     overrides: Sequence[str] = (),
@@ -65,20 +91,15 @@ def build_deployment(
     Raises
     ------
     UsageError
-        If ``cron`` is not a valid cron expression.
+        If ``cron`` or ``timezone`` is not valid (:func:`cron_schedule`).
     """
-    from prefect.schedules import Cron
-
     from flows.pipeline import pipeline
     from flows.registry import resolve_config_path
     from ilcirl_core.config import load_config
 
     path = resolve_config_path(config)
     load_config(path, list(overrides))
-    try:
-        schedule = Cron(cron, timezone=timezone) if timezone else Cron(cron)
-    except Exception as err:
-        raise UsageError(f"--cron {cron!r} is not a valid cron expression: {err}") from None
+    schedule = cron_schedule(cron, timezone)
     return pipeline.to_deployment(
         name=name,
         schedules=[schedule],
@@ -203,6 +224,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """``ilcirl serve``: build the cron deployment and serve it against a Prefect server."""
+    cron_schedule(args.cron, args.timezone)  # a bad schedule is named before anything else
     if not os.environ.get("PREFECT_API_URL"):
         print(
             "ilcirl serve needs a running Prefect server (the temporary one cannot schedule):\n"

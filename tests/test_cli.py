@@ -82,6 +82,22 @@ def test_serve_without_a_prefect_server_explains_what_to_start(
     assert "prefect server start" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("flags", "needle"),
+    [
+        (["--timezone", "Mars/Olympus"], "--timezone 'Mars/Olympus' is not an IANA timezone"),
+        (["--cron", "61 * * * *"], "--cron '61 * * * *' is not a valid cron expression"),
+    ],
+)
+def test_serve_names_a_bad_schedule_before_anything_else(
+    flags: list[str], needle: str, capsys: pytest.CaptureFixture
+) -> None:
+    """Before the server check: a bad schedule is the error even where no server runs."""
+    assert main(["serve", "--config", str(QUICK), *flags]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "prefect server start" not in err and "Traceback" not in err
+
+
 def test_ui_binds_to_localhost_on_the_embedded_store(data_dir: Path) -> None:
     cmd = ui_command(5123)
     assert cmd[cmd.index("--host") + 1] == "127.0.0.1"
