@@ -1,4 +1,5 @@
-"""The code that docs/method.md cites exists where it says.
+"""The code that docs/method.md cites exists where it says, and the config fields the docs
+name are fields.
 
 ``docs/method.md`` maps the paper to the code with citations in backticks: ``path.py::name``
 (a path under ``ilcirl_core/`` unless it starts with a top-level package), where ``name``
@@ -13,6 +14,7 @@ from __future__ import annotations
 import importlib
 import re
 from pathlib import Path
+from typing import get_args
 
 import pytest
 
@@ -98,3 +100,48 @@ def test_a_cited_name_resolves_in_its_module(citation: str, module: str, name: s
 def test_a_cited_file_exists(path: str) -> None:
     candidates = [ROOT / path, ROOT / "ilcirl_core" / path]
     assert any(p.is_file() for p in candidates), f"docs/method.md cites `{path}`: no such file"
+
+
+def _config_fields(section: str) -> set[str]:
+    """The field names of config section ``section`` (of every plant kind for ``plant``)."""
+    from ilcirl_core.config import ExperimentConfig
+
+    def models(t: object) -> list[type]:
+        if isinstance(t, type) and hasattr(t, "model_fields"):
+            return [t]
+        return [m for arg in get_args(t) for m in models(arg)]
+
+    annotation = ExperimentConfig.model_fields[section].annotation
+    return {name for model in models(annotation) for name in model.model_fields}
+
+
+def config_mentions() -> list[tuple[str, str, str]]:
+    """``(file, section, field)`` for every ``section.field`` in backticks in README.md and
+    docs/*.md whose first part is a config section (``ilc.batches``, ``--set
+    online.seeds=[0, 1]``); module files such as ``ilc.py`` are not mentions."""
+    from ilcirl_core.config import ExperimentConfig
+
+    sections = set(ExperimentConfig.model_fields)
+    dotted = re.compile(r"^([a-z_]+)\.([A-Za-z_]\w*)(?:\.\w+)*(?:\s*[=:].*)?$")
+    found = set()
+    for doc in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for span in SPAN.findall(doc.read_text(encoding="utf-8")):
+            for piece in re.split(r"[ ,]+", span):
+                m = dotted.match(piece)
+                if m and m[1] in sections and m[2] != "py":
+                    found.add((doc.name, m[1], m[2]))
+    return sorted(found)
+
+
+def test_the_docs_mention_config_fields() -> None:
+    assert len(config_mentions()) > 50  # the parser finds them
+    assert ("README.md", "ilc", "batches") in config_mentions()
+
+
+@pytest.mark.parametrize(("doc", "section", "field"), config_mentions())
+def test_a_config_field_the_docs_name_exists(doc: str, section: str, field: str) -> None:
+    """A renamed or misplaced field in the docs would send a user's ``--set`` to an error."""
+    assert field in _config_fields(section), (
+        f"{doc} names `{section}.{field}`; the fields of {section!r} are "
+        f"{sorted(_config_fields(section))}"
+    )
