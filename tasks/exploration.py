@@ -49,7 +49,7 @@ def _work(cfg: ExperimentConfig) -> float:
 
 SPEC = StageSpec(
     name="exploration",
-    version=2,
+    version=3,
     reads=STAGE_READS["exploration"],
     upstream=("rto", "ltv", "pretrain"),
     compute=_compute,

@@ -38,7 +38,7 @@ def _report(tables: Mapping[str, pd.DataFrame]) -> list[tuple[str, pd.DataFrame]
 
 SPEC = StageSpec(
     name="pretrain",
-    version=2,
+    version=3,
     reads=STAGE_READS["pretrain"],
     upstream=("rto", "ltv"),
     compute=_compute,

@@ -322,3 +322,47 @@ def test_policy_mean_is_sb3s_distribution_mean_with_its_gradients(cfg):
     for a, b in zip(g_ours, g_theirs, strict=True):
         assert (a is None and b is None) or th.equal(a, b)
     assert any(g is not None for g in g_ours)
+
+
+class _CountingEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Episodes of ``steps`` steps that report ``episode_metrics`` at their end, and count
+    every step taken."""
+
+    def __init__(self, steps: int) -> None:
+        self.observation_space = gym.spaces.Box(-1, 1, shape=(2,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1, 1, shape=(1,), dtype=np.float32)
+        self.steps, self.t, self.taken = steps, 0, 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action: np.ndarray):
+        self.t += 1
+        self.taken += 1
+        info = {"episode_metrics": {"cost": float(action[0]) ** 2}} if self.t == self.steps else {}
+        return np.zeros(2, np.float32), -(float(action[0]) ** 2), False, self.t == self.steps, info
+
+
+@pytest.mark.parametrize(("K", "updates"), [(4, 2), (3, 1)])
+def test_an_episode_that_completes_a_rollout_is_learnt_before_its_evaluation(
+    K: int, updates: int
+) -> None:
+    """Rollouts of two 5-step episodes: the update after episodes 2 and 4 comes before
+    their ``on_episode`` call (which sees the agent that learnt from them); a last episode
+    that completes its rollout is learnt from, one inside a rollout stops training at once,
+    and no step is taken after the K-th episode either way."""
+    from stable_baselines3 import PPO
+
+    from ilcirl_core.rl.training import train_episodes
+
+    env = _CountingEnv(5)
+    agent = PPO("MlpPolicy", env, n_steps=10, batch_size=5, n_epochs=2, seed=0, device="cpu")
+    seen: dict[int, int] = {}  # episodes done -> PPO updates done when on_episode ran
+    cb = train_episodes(agent, K, 5, on_episode=lambda n: seen.update({n: agent._n_updates}))
+    n_epochs = agent.n_epochs
+    assert len(cb.rows) == K and env.unwrapped.taken == 5 * K
+    assert agent._n_updates == updates * n_epochs and len(cb.diagnostics) == updates
+    expected = {1: 0, 2: 1, 3: 1, 4: 2}  # rollouts end with episodes 2 and 4
+    assert seen == {n: expected[n] * n_epochs for n in range(1, K + 1)}

@@ -42,6 +42,15 @@ class EpisodeCollector(BaseCallback):
     on_episode
         Called with the number of finished episodes after each one (e.g. to run evaluation
         episodes between training episodes). Its wall time is excluded from ``wall_s``.
+
+    Notes
+    -----
+    An episode that ends on the last step of a rollout is followed by the PPO update that
+    learns from it, so ``on_episode`` for it runs after that update (at the next rollout's
+    start, or at the end of training): the agent it sees has learnt from every finished
+    episode whose rollout is complete. For the same reason a last episode that completes
+    its rollout does not stop training before the update; one that ends inside a rollout
+    does (PPO learns from full rollouts only, so that partial rollout is never learnt).
     """
 
     def __init__(
@@ -66,6 +75,7 @@ class EpisodeCollector(BaseCallback):
         self._last_update = 0.0
         self.t0 = time.perf_counter()
         self.paused_s = 0.0  # wall time spent in ``on_episode``
+        self._after_update: list[int] = []  # episode counts whose on_episode awaits an update
 
     def _read_diagnostics(self) -> None:
         """Keep the ``train/*`` values SB3 recorded in its last update (policy and value
@@ -89,11 +99,26 @@ class EpisodeCollector(BaseCallback):
 
     def _on_rollout_start(self) -> None:
         self._read_diagnostics()
+        self._run_after_update()
 
     def _on_training_end(self) -> None:
         self._read_diagnostics()
+        self._run_after_update()
+
+    def _run_on_episode(self, n: int) -> None:
+        if self.on_episode is not None:
+            t0 = time.perf_counter()
+            self.on_episode(n)
+            self.paused_s += time.perf_counter() - t0
+
+    def _run_after_update(self) -> None:
+        pending, self._after_update = self._after_update, []
+        for n in pending:
+            self._run_on_episode(n)
 
     def _on_step(self) -> bool:
+        # this step completes the rollout: PPO's update follows before the next step
+        completes = self.locals["n_steps"] + 1 >= self.locals["n_rollout_steps"]
         for info in self.locals["infos"]:
             if "episode_metrics" in info and len(self.rows) < self.total:
                 row = dict(info["episode_metrics"])
@@ -103,11 +128,11 @@ class EpisodeCollector(BaseCallback):
                     self.trajectories.append(info["episode_trajectory"])
                 if self.progress is not None:
                     self.progress(self.offset + len(self.rows), self.grand_total)
-                if self.on_episode is not None:
-                    t0 = time.perf_counter()
-                    self.on_episode(len(self.rows))
-                    self.paused_s += time.perf_counter() - t0
-        return len(self.rows) < self.total
+                if completes:
+                    self._after_update.append(len(self.rows))
+                else:
+                    self._run_on_episode(len(self.rows))
+        return len(self.rows) < self.total or completes
 
 
 def train_episodes(
@@ -131,7 +156,14 @@ def train_episodes(
         ``diagnostics`` (PPO's per-update training diagnostics).
     """
     cb = EpisodeCollector(episodes, progress, offset, grand_total, on_episode)
-    agent.learn(total_timesteps=episodes * steps + agent.n_steps, callback=cb)
+    # SB3 stops at this many steps only after a complete rollout's update, i.e. when the
+    # last episode completes one; otherwise the callback stops inside the last rollout
+    agent.learn(total_timesteps=episodes * steps, callback=cb)
+    if len(cb.rows) != episodes:
+        raise RuntimeError(
+            f"training ran {len(cb.rows)} episodes instead of {episodes}: its env's episodes "
+            f"must take exactly {steps} steps"
+        )
     return cb
 
 
@@ -250,7 +282,7 @@ def train_seed(  # long: its numpydoc docstring
     t0 = time.perf_counter()
     cb = train_episodes(agent, K, model.N, progress, offset, grand_total, on_episode=evaluator)
     wall = time.perf_counter() - t0
-    train_s = cb.rows[-1]["wall_s"] if cb.rows else wall
+    train_s = wall - cb.paused_s  # the last update included, the evaluations not
     last = save_agent(agent)
     stored, promotion = _promoted(cfg, evaluator, last, K)
     t0 = time.perf_counter()
@@ -282,7 +314,11 @@ def _promoted(
         why = "online.promotion = last" if best else "no agent_alone evaluation"
         return last, {"episode": K, "reason": why}
     viol, fall, over, mse = best.score
-    what = "the pretrained agent" if best.episode == 0 else f"the agent after {best.episode}"
+    what = (
+        "the starting agent (before any training episode)"
+        if best.episode == 0
+        else f"the agent after {best.episode} training episodes"
+    )
     reason = (
         f"{what} has the best agent-alone evaluation of {len(evaluator.points)} points "
         f"(violations {viol:g}, fallbacks {fall:g}, "
