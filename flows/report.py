@@ -134,7 +134,12 @@ def stages_from_run(run_id: str) -> tuple[dict[str, Any], list[StageEntry], str,
 
 
 def _table(df: pd.DataFrame, max_rows: int = 60) -> str:
-    df = df.head(max_rows)
+    """``df``'s first ``max_rows`` rows as an HTML table, without its index.
+
+    The columns' name is dropped (a pivot's ``method``, say): ``to_html`` would print it
+    as a header over an empty column.
+    """
+    df = df.head(max_rows).rename_axis(columns=[None] * df.columns.nlevels)
     return df.to_html(
         index=False, float_format=lambda v: f"{v:.4g}", border=0, classes="tbl", na_rep="–"
     )

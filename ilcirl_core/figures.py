@@ -7,13 +7,17 @@ bounds come from the plant (:class:`ilcirl_core.plant.BatchPlant`).
 
 from __future__ import annotations
 
+import matplotlib as mpl
 import numpy as np
 import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize, same_color
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from ilcirl_core.plant import BatchPlant
-from ilcirl_core.plotting import MARKED_POINTS, metric_curves, trajectory_3d
+from ilcirl_core.plotting import MARKED_POINTS, STYLES, metric_curves, trajectory_3d
 
 #: states of one unit share a panel of the nominal figure unless their peaks differ more
 PANEL_RANGE_RATIO = 20.0
@@ -24,6 +28,20 @@ STEP_LABELS = {
     "u": "applied input u",
     "u_ilc": "informer input u_ILC",
 }
+#: the colormap :func:`~ilcirl_core.plotting.trajectory_3d` colours batches / episodes with
+BATCH_CMAP = "viridis"
+#: line style, marker and marker fill of each evaluation mode (coinciding curves stay visible)
+EVAL_STYLES = {
+    "fused": ("-", "o", "full"),
+    "agent_alone": ("--", "s", "none"),
+    "informer_alone": (":", "^", "full"),
+}
+#: x label of the per-episode curves of the compare stage
+EPISODE_LABEL = "training episode"
+#: x label of the evaluation curves: evaluation ``k`` follows ``k`` training episodes
+EVALUATION_LABEL = "training episodes completed before the evaluation (0: before online training)"
+#: names of the pretraining methods in the ``comparison`` table of the pretrain stage
+PRETRAIN_METHODS = {"init": "initial policy", "ppo": "PPO (Algorithm 1)", "bc": "behaviour cloning"}
 
 
 # ------------------------------------------------------------------- plant-aware helpers
@@ -71,7 +89,7 @@ def _state_3d(
     episode_col: str,
     title: str,
 ) -> Figure:
-    return trajectory_3d(
+    fig = trajectory_3d(
         traj,
         name,
         label=plant.label(name),
@@ -81,6 +99,30 @@ def _state_3d(
         title=title,
         time_label=time_label(plant),
     )
+    return _annotate_3d(fig, traj, episode_col)
+
+
+def _annotate_3d(fig: Figure, traj: pd.DataFrame, episode_col: str) -> Figure:
+    """A legend entry for the bound planes and a colour bar of the batch / episode index.
+
+    :func:`~ilcirl_core.plotting.trajectory_3d` colours batch ``k`` with :data:`BATCH_CMAP`
+    at ``(k - first) / (last - first)`` and draws each bound as a red dotted rectangle.
+    """
+    ax = fig.axes[0]
+    bounds = [
+        ln for ln in ax.lines if ln.get_linestyle() == ":" and same_color(ln.get_color(), "r")
+    ]
+    if bounds:
+        bounds[0].set_label("bounds" if len(bounds) > 1 else "bound")
+    if any(not ln.get_label().startswith("_") for ln in ax.lines):
+        ax.legend(loc="upper left")
+    lo = float(traj[episode_col].min())
+    hi = max(float(traj[episode_col].max()), lo + 1)
+    mappable = ScalarMappable(Normalize(lo, hi), mpl.colormaps[BATCH_CMAP])
+    bar = fig.colorbar(mappable, ax=ax, shrink=0.5, pad=0.1, label=episode_col)
+    bar.locator = MaxNLocator(integer=True)
+    bar.update_ticks()
+    return fig
 
 
 def _records_3d(
@@ -97,7 +139,7 @@ def _records_3d(
     figs = {}
     for name in plant.input_names:
         suffix = f"_{name}" if plant.nu > 1 else ""
-        figs[f"{prefix}{suffix}_3d"] = trajectory_3d(
+        fig = trajectory_3d(
             traj,
             f"{key}_{name}",
             label=_step_label(plant, key, name),
@@ -106,6 +148,7 @@ def _records_3d(
             title=title + (f" ({name})" if plant.nu > 1 else ""),
             time_label=time_label(plant),
         )
+        figs[f"{prefix}{suffix}_3d"] = _annotate_3d(fig, traj, "episode")
     return figs
 
 
@@ -206,32 +249,68 @@ def pretrain_figures(tables: dict[str, pd.DataFrame], plant: BatchPlant) -> dict
         )
     curve = tables.get("ppo_curve")
     if curve is not None and "imitation_mean" in curve:
-        fig = Figure(figsize=(7.0, 4.2), layout="constrained")
-        ax = fig.add_subplot()
-        ax.plot(
-            np.arange(1, len(curve) + 1),
-            curve["imitation_mean"],
-            marker="o" if len(curve) <= MARKED_POINTS else None,
-            ms=3,
-            label="PPO (Algorithm 1)",
+        figs["pretrain_imitation"] = _imitation_figure(
+            curve, tables.get("bc_curve"), tables.get("comparison"), plant
         )
-        bc = tables.get("bc_curve")
-        if bc is not None and "rmse_input" in bc:
-            ax.axhline(
-                float(bc["rmse_input"].iloc[-1]),
-                color="C1",
-                ls="--",
-                label="behaviour cloning (final RMSE)",
-            )
-        ax.set_xlabel("episode")
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.set_ylabel("mean |a − u_ILC| (input scale)")
-        ax.set_yscale("log")
-        ax.set_title("imitation error during pretraining")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        figs["pretrain_imitation"] = fig
     return figs
+
+
+def _imitation_figure(
+    ppo_curve: pd.DataFrame,
+    bc_curve: pd.DataFrame | None,
+    comparison: pd.DataFrame | None,
+    plant: BatchPlant,
+) -> Figure:
+    """Algorithm 1's imitation error per episode, and behaviour cloning's per epoch.
+
+    The left panel holds one quantity, the mean over steps of ``Σ_i |a_i - u_ILC,i| /
+    scale_i``: over Algorithm 1's (stochastic) training episodes, and the deterministic
+    held-out error of each agent of the ``comparison`` table. Behaviour cloning's curve is
+    its training RMSE (the policy mean against ``u_ILC`` on the fitted pairs), another
+    quantity, so it has an axis of its own on the right.
+    """
+    bc = bc_curve if bc_curve is not None and "rmse_input" in bc_curve else None
+    fig = Figure(figsize=(10.0 if bc is not None else 7.0, 4.2), layout="constrained")
+    axes = fig.subplots(1, 1 if bc is None else 2, squeeze=False)[0]
+    ax = axes[0]
+    ax.plot(
+        np.arange(1, len(ppo_curve) + 1),
+        ppo_curve["imitation_mean"],
+        color="C0",
+        marker="o" if len(ppo_curve) <= MARKED_POINTS else None,
+        ms=3,
+        label=f"{PRETRAIN_METHODS['ppo']}, training episodes",
+    )
+    if comparison is not None and "imitation_mae" in comparison:
+        # the initial policy's error is close to PPO's: a line style of its own
+        styles = {"init": ("0.4", "-."), "ppo": ("C0", ":"), "bc": ("C1", ":")}
+        for i, row in enumerate(comparison.itertuples()):
+            colour, ls = styles.get(str(row.method), (f"C{i + 2}", ":"))
+            ax.axhline(
+                float(row.imitation_mae),
+                color=colour,
+                ls=ls,
+                label=f"held-out: {PRETRAIN_METHODS.get(str(row.method), row.method)}",
+            )
+    one_unit = plant.nu == 1 and plant.input_scale is None
+    unit = plant.units.get(plant.input_names[0], "") if plant.nu == 1 else ""
+    ax.set_xlabel("Algorithm 1 episode")
+    ax.set_ylabel(f"mean |a − u_ILC| ({unit if one_unit and unit else 'input scale'})")
+    ax.set_title("Algorithm 1 episodes, and each agent on held-out batches")
+    if bc is not None:
+        ax_bc = axes[1]
+        ax_bc.plot(bc["epoch"], bc["rmse_input"], color="C1")
+        ax_bc.set_xlabel("behaviour cloning epoch")
+        # raw actions span [-1, 1]: the RMSE is scaled back by the inputs' half-range
+        ax_bc.set_ylabel(f"BC training RMSE of a vs u_ILC ({unit or 'input units'})")
+        ax_bc.set_title("behaviour cloning: training RMSE per epoch")
+    for a in axes:
+        a.xaxis.set_major_locator(MaxNLocator(integer=True))
+        a.set_yscale("log")
+        a.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    fig.suptitle("imitation error during pretraining")
+    return fig
 
 
 def _first_seed(traj: pd.DataFrame, method: str | None = None) -> pd.DataFrame:
@@ -326,6 +405,8 @@ def comparison_figures(
             title=f"{plant.labels.get(pr, pr)} at the batch end per episode, median and IQR",
             ylabel=f"{pr_label} at T_f",
         )
+    for fig in figs.values():
+        fig.axes[0].set_xlabel(EPISODE_LABEL)
     if evaluation is not None and len(evaluation) and "mse_tracked" in evaluation:
         figs["evaluation_mse"] = _evaluation_figure(evaluation, ylabel)
     return figs
@@ -354,23 +435,80 @@ def _long_episode_metrics(episodes: pd.DataFrame) -> pd.DataFrame:
 
 
 def _evaluation_figure(evaluation: pd.DataFrame, ylabel: str) -> Figure:
-    """The tracking MSE of the deterministic evaluation episodes, per method and mode."""
-    ev = evaluation.rename(columns={"train_episode": "episode"})
-    ev_long = ev.melt(
-        id_vars=["method", "seed", "episode", "mode"],
-        value_vars=["mse_tracked"],
-        var_name="metric",
-        value_name="value",
+    """The tracking MSE of the deterministic evaluation episodes, per method and mode.
+
+    Colour marks the method, line style and marker the mode (:data:`EVAL_STYLES`); a mode
+    whose series is the same for every method (the informer alone on the same batches) is
+    drawn once. Lines are medians over seeds with interquartile bands.
+    """
+    fig = Figure(figsize=(7.0, 4.2), layout="constrained")
+    ax = fig.add_subplot()
+    methods = list(pd.unique(evaluation["method"]))
+    colours = {m: f"C{i}" for i, m in enumerate(methods)}
+    modes = [m for m in EVAL_STYLES if m in set(evaluation["mode"])]
+    modes += [m for m in pd.unique(evaluation["mode"]) if m not in EVAL_STYLES]
+    for i, mode in enumerate(modes):
+        g = evaluation[evaluation["mode"] == mode]
+        style = EVAL_STYLES.get(str(mode), (STYLES[i % len(STYLES)], "D", "full"))
+        name = str(mode).replace("_", " ")
+        if _same_for_all_methods(g):
+            shared = f"{name} (same for {', '.join(map(str, g['method'].unique()))})"
+            first = g[g["method"] == g["method"].iloc[0]]
+            _evaluation_line(ax, first, shared, f"C{len(methods)}", style)
+            continue
+        for method, gm in g.groupby("method", sort=False):
+            _evaluation_line(ax, gm, f"{method}, {name}", colours[method], style)
+    if (evaluation["mse_tracked"] > 0).all():
+        ax.set_yscale("log")
+    ax.set_xlabel(EVALUATION_LABEL)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_ylabel(ylabel)
+    ax.set_title(f"deterministic evaluation episodes: {ylabel.split(' (')[0]}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return fig
+
+
+def _same_for_all_methods(g: pd.DataFrame) -> bool:
+    """Whether two or more methods have the same ``mse_tracked`` at every seed and episode."""
+    wide = g.pivot_table(
+        index=["seed", "train_episode"], columns="method", values="mse_tracked", dropna=False
+    ).to_numpy(float)
+    return (
+        wide.shape[1] > 1
+        and bool(np.isfinite(wide).all())
+        and bool(np.allclose(wide, wide[:, :1], rtol=1e-9, atol=0.0))
     )
-    ev_long["group"] = ev_long["method"] + "/" + ev_long["mode"]
-    return metric_curves(
-        ev_long,
-        "mse_tracked",
-        x="episode",
-        group="group",
-        title=f"deterministic evaluation episodes: {ylabel.split(' (')[0]}",
-        ylabel=ylabel,
+
+
+def _evaluation_line(
+    ax: Axes, g: pd.DataFrame, label: str, colour: str, style: tuple[str, str, str]
+) -> None:
+    """One median line (and IQR band over seeds) of ``mse_tracked`` against the episode."""
+    ls, marker, fill = style
+    stats = g.groupby("train_episode")["mse_tracked"]
+    med = stats.median()
+    ax.plot(
+        med.index,
+        med.to_numpy(),
+        color=colour,
+        ls=ls,
+        lw=1.5,
+        alpha=0.8,
+        marker=marker,
+        ms=4 if fill == "full" else 7,  # a hollow marker around a filled one
+        fillstyle=fill,
+        markevery=max(1, len(med) // MARKED_POINTS),
+        label=label,
     )
+    if g["seed"].nunique() > 1:
+        ax.fill_between(
+            med.index,
+            stats.quantile(0.25).to_numpy(),
+            stats.quantile(0.75).to_numpy(),
+            color=colour,
+            alpha=0.15,
+        )
 
 
 def exploration_figure(per_seed: pd.DataFrame, plant: BatchPlant) -> Figure:

@@ -6,7 +6,11 @@ import io
 import re
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
+from matplotlib.collections import QuadMesh
+from matplotlib.colors import same_color
 from matplotlib.figure import Figure
 
 from ilcirl_core import figures, stages
@@ -79,7 +83,13 @@ def test_ilc_figures_have_axes_units_and_reference(tiny):
     ax = T.axes[0]
     # one line per batch + the reference (twice) + the two bound rectangles
     assert len(ax.lines) == 3 + 2 + 2
-    assert "reference" in [t.get_text() for t in ax.get_legend().get_texts()]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["reference", "bounds"]
+    # a colour bar names the batch of each colour: the first and last lines' colours
+    (bar,) = [a for a in T.axes if a is not ax]
+    assert bar.get_ylabel() == "batch"
+    (mappable,) = [c for c in bar.collections if isinstance(c, QuadMesh)]  # its colours
+    for line, k in ((ax.lines[0], 0), (ax.lines[2], 2)):
+        assert same_color(line.get_color(), mappable.to_rgba(k))
     assert {"batch", "MSE of T (K²)"} <= _labels(figs["ilc_mse_tracked"])
     # the bounds drawn are the plant's: the two rectangles sit at the temperature band
     z = sorted({round(float(line.get_data_3d()[2][0]), 6) for line in ax.lines[-2:]})
@@ -104,8 +114,60 @@ def test_rl_figures_cover_figs_9_to_16(tiny):
     assert "applied input u (L/s)" in _labels(base["ppo_action_3d"])
     lines = comp["mse_comparison"].axes[0].get_legend().get_texts()
     assert {t.get_text() for t in lines} == {"ilcirl", "ppo", "informer"}
+    assert comp["mse_comparison"].axes[0].get_xlabel() == "training episode"
+    # the imitation figure: held-out errors beside the training curve, BC's RMSE apart
+    left, right = pre["pretrain_imitation"].axes
+    assert left.get_ylabel() == "mean |a − u_ILC| (L/s)"
+    assert right.get_ylabel() == "BC training RMSE of a vs u_ILC (L/s)"
+    legend = [t.get_text() for t in left.get_legend().get_texts()]
+    assert {"held-out: PPO (Algorithm 1)", "held-out: behaviour cloning"} <= set(legend)
+    bc = tiny["pretrain"].tables["bc_curve"]
+    np.testing.assert_array_equal(right.lines[0].get_ydata(), bc["rmse_input"])
     for fig in (*pre.values(), *onl.values(), *base.values(), *comp.values()):
         assert len(_png(fig)) > 2000
+
+
+def _evaluation(informer_ppo: float) -> pd.DataFrame:
+    """Evaluation rows of two methods and two seeds; ilcirl's fused equals its agent."""
+    rows = []
+    for seed in (0, 1):
+        for ep in (0, 5, 10):
+            mse = {"fused": 1.0 / (ep + 1), "agent_alone": 1.0 / (ep + 1)}
+            rows += [("ilcirl", seed, ep, m, v) for m, v in mse.items()]
+            rows += [("ilcirl", seed, ep, "informer_alone", 0.5)]
+            rows += [
+                ("ppo", seed, ep, "agent_alone", 50.0),
+                ("ppo", seed, ep, "informer_alone", informer_ppo),
+            ]
+    return pd.DataFrame(rows, columns=["method", "seed", "train_episode", "mode", "mse_tracked"])
+
+
+def test_evaluation_figure_draws_shared_series_once_and_every_line_apart():
+    fig = figures._evaluation_figure(_evaluation(0.5), "MSE of T (K²)")
+    ax = fig.axes[0]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == [
+        "ilcirl, fused",
+        "ilcirl, agent alone",
+        "ppo, agent alone",
+        "informer alone (same for ilcirl, ppo)",
+    ]
+    looks = {(ln.get_color(), ln.get_linestyle(), ln.get_marker()) for ln in ax.lines}
+    assert len(looks) == len(ax.lines) == 4
+    assert ax.get_xlabel().startswith("training episodes completed before the evaluation")
+    # informer series that differ are both drawn
+    fig = figures._evaluation_figure(_evaluation(0.6), "MSE of T (K²)")
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert {"ilcirl, informer alone", "ppo, informer alone"} <= set(labels)
+
+
+def test_report_table_has_no_columns_name_header():
+    from flows.report import _table
+
+    wide = pd.DataFrame({"method": ["a", "b"], "metric": ["m", "m"], "mean": [1.0, 2.0]})
+    wide = wide.pivot_table(index="metric", columns="method", values="mean").reset_index()
+    page = _table(wide)
+    assert re.findall(r"<th>([^<]*)</th>", page) == ["metric", "a", "b"]
 
 
 def test_report_regenerates_from_artifacts_alone(tmp_path: Path, monkeypatch, caplog):
@@ -138,6 +200,9 @@ def test_report_regenerates_from_artifacts_alone(tmp_path: Path, monkeypatch, ca
     for title in ("RTO result (Eq. 56)", "ILC convergence", "IL-CIRL vs plain PPO"):
         assert title in text
     assert text.count("data:image/png;base64,") >= 15
+    # the compare table's header has no pivot's columns name over an empty column
+    compare = text[text.index("IL-CIRL vs plain PPO") :]
+    assert re.findall(r"<th>([^<]*)</th>", compare)[:2] == ["metric", "window"]
     # nothing stored for another config: a clear error, no computation
     with pytest.raises(ReportError, match="no stage of"):
         build_report(str(cfg_file), ["seed=99", "plant.CB_sp=0.57"], tmp_path / "c.html")
