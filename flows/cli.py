@@ -26,7 +26,7 @@ import os
 import sys
 import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -132,8 +132,14 @@ def _print_where(result: dict[str, Any], t0: float) -> None:
 
 
 # ----------------------------------------------------------------------------- commands
-def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | None) -> int:
-    """``run`` and ``explore``: check, print the plan, then run the pipeline flow."""
+def _run_flow(
+    args: argparse.Namespace,
+    names: Sequence[str],
+    then: Callable[[dict[str, Any]], None] | None = None,
+    **flags: str | None,
+) -> int:
+    """``run`` and ``explore``: check, print the plan, then run the pipeline flow (and
+    ``then(result)`` before the record's address)."""
     from flows.preflight import preflight, print_plan
     from flows.registry import check_upstream_stored, load_stages, plan, upstream_map
     from flows.store_run import can_skip_prefect, run_from_store
@@ -169,8 +175,29 @@ def _run_flow(args: argparse.Namespace, names: Sequence[str], **flags: str | Non
             )
     print(f"\nconfig {cfg.name!r} ({path}), hash {result['config_hash']}")
     _print_stage_rows(result["stages"])
+    if then is not None:
+        then(result)
     _print_where(result, t0)
     return 0
+
+
+def _print_exploration(result: dict[str, Any]) -> None:
+    """The exploration study's errors per initial log-std, from its stored table."""
+    from tasks._stage import default_store
+
+    row = result["stages"].get("exploration")
+    store = default_store()
+    found = store.lookup("exploration", row["key"]) if row else None
+    if found is None or found.manifest is None:
+        return
+    study = store.load_tables(found.manifest)["study"]
+    print("\nexploration: tracking MSE per initial log-std (mean over seeds)")
+    print(f"{'log_std_init':>12}  {'training, last 100':>18}  {'agent alone, end':>16}  seeds")
+    for _, r in study.iterrows():
+        print(
+            f"{r['log_std_init']:>12.2f}  {r['train_mse_tracked_last_100']:>18.4f}  "
+            f"{r['eval_agent_alone_mse_tracked_end']:>16.4f}  {int(r['n_seeds'])}"
+        )
 
 
 def _prestart_stage_pool(stages: Sequence[Any], rows: Sequence[Any]) -> None:
@@ -192,7 +219,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_explore(args: argparse.Namespace) -> int:
     """``ilcirl explore``: the exploration study through Prefect."""
-    return _run_flow(args, EXPLORATION, refresh=args.refresh)
+    return _run_flow(args, EXPLORATION, _print_exploration, refresh=args.refresh)
 
 
 def cmd_status(args: argparse.Namespace) -> int:

@@ -340,3 +340,28 @@ def test_run_summary_prints_the_parent_run_page_when_a_ui_is_known(
     _print_where(result, time.perf_counter())
     out = capsys.readouterr().out
     assert "http://127.0.0.1:5123/#/experiments/7/runs/abc123?workflowType=machine_learning" in out
+
+
+def test_explore_prints_its_errors_per_log_std(
+    data_dir: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """The summary ``explore`` prints is the stored study table's, row by row."""
+    from flows.cli import _print_exploration
+
+    study = pd.DataFrame(
+        {
+            "log_std_init": [-3.0, -1.0],
+            "train_mse_tracked_last_100": [0.25, 1.5],
+            "eval_agent_alone_mse_tracked_end": [0.125, 2.0],
+            "n_seeds": [2, 2],
+        }
+    )
+    store = ArtifactStore(data_dir / "artifacts")
+    out = StageOutput(tables={"study": study})
+    store.write("exploration", "e" * 64, out, version=3, config={}, upstream={})
+    _print_exploration({"stages": {"exploration": {"key": "e" * 64}}})
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-2].split() == ["-3.00", "0.2500", "0.1250", "2"]
+    assert lines[-1].split() == ["-1.00", "1.5000", "2.0000", "2"]
+    _print_exploration({"stages": {"exploration": {"key": "f" * 64}}})  # not stored: silent
+    assert capsys.readouterr().out == ""
