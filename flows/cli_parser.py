@@ -59,7 +59,7 @@ def _add_run_commands(sub: Any) -> None:
         "status",
         help="show what is stored for a config, stage by stage",
         description="For each stage: its key for this config, whether a verified artifact "
-        "exists, and for a stage still to compute, its estimated time. Runs nothing.",
+        "exists, and for a stage still to compute, its estimated time. Computes nothing.",
     )
     _add_config_args(p)
 
@@ -117,7 +117,7 @@ def _add_service_commands(sub: Any) -> None:
         "--out",
         type=Path,
         default=None,
-        help="output file, or a folder to write it into (default data/reports/)",
+        help="output file, or a folder to write it into (default: the data folder's reports/)",
     )
 
 
@@ -144,6 +144,26 @@ def _add_sweep_command(sub: Any) -> None:
     p.add_argument("--no-track", action="store_true", help="do not log to MLflow")
 
 
+class _Version(argparse.Action):
+    """``--version``: the installed package's version and the checkout's commit, found only
+    when asked (every other command starts without them)."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, help="print the version and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: Any, **kwargs: Any) -> None:
+        from importlib.metadata import PackageNotFoundError, version
+
+        from tasks.tracking import git_commit
+
+        try:
+            text = f"ilcirl {version('ilcirl')}"
+        except PackageNotFoundError:
+            text = "ilcirl (not installed)"
+        print(f"{text}, commit {git_commit(Path(__file__).resolve().parents[1])}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``ilcirl`` argument parser (one sub-parser per command)."""
     parser = argparse.ArgumentParser(
@@ -151,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="IL-CIRL batch-process-control study as a cached Prefect pipeline.",
         epilog="State lives under the repository's data/ folder (ILCIRL_DATA_DIR moves it).",
     )
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_run_commands(sub)
     _add_service_commands(sub)

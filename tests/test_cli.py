@@ -365,3 +365,15 @@ def test_explore_prints_its_errors_per_log_std(
     assert lines[-1].split() == ["-1.00", "1.5000", "2.0000", "2"]
     _print_exploration({"stages": {"exploration": {"key": "f" * 64}}})  # not stored: silent
     assert capsys.readouterr().out == ""
+
+
+def test_version_names_the_package_and_the_commit(capsys: pytest.CaptureFixture) -> None:
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"ilcirl {version('ilcirl')}, commit ")
+    commit = out.split("commit ")[1].strip().removesuffix("+dirty")
+    assert commit == "unknown" or (len(commit) == 40 and int(commit, 16) >= 0)

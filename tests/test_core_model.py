@@ -88,6 +88,10 @@ def test_quick_yaml_has_the_same_physics():
         # the stages group rows by seed: a repeated one would merge two runs into one group
         ("online.seeds=[3, 0, 3]", "'online.seeds': Value error, [3] given more than once"),
         ("exploration.log_stds=[-1, -1.0]", "[-1.0] given more than once"),
+        (
+            "online.seeds=0",
+            "'online.seeds' = 0: Input should be a valid tuple; give a list, e.g. [0]",
+        ),
     ],
 )
 def test_bad_values_name_field_value_and_range(override, needle):

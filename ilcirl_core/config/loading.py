@@ -37,6 +37,8 @@ def _format_errors(err: ValidationError) -> str:
             ctx = e.get("ctx", {})
             loc, shown = f"{loc}.kind", f" = {ctx.get('tag')!r}"
             msg = f"not a kind; the kinds are {ctx.get('expected_tags')}"
+        if e["type"] in ("tuple_type", "list_type") and not isinstance(value, dict | list | tuple):
+            msg += f"; give a list, e.g. [{value}]"  # YAML's flow form, as in --set a.b=[1, 2]
         parent, model = _section_at(tuple(e["loc"])[:-1])
         if e["type"] == "extra_forbidden" and model is not None:
             known = sorted(model.model_fields)
