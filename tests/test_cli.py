@@ -35,7 +35,7 @@ def data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     [
         ([], "status"),
         (["run"], "--refresh"),
-        (["status"], "Runs nothing"),
+        (["status"], "Computes nothing"),
         (["serve"], "prefect server"),
         (["ui"], "127.0.0.1"),
         (["report"], "nothing is recomputed"),
