@@ -347,12 +347,16 @@ def _drain_dask_workers() -> None:
 
 
 def _write_outputs(
-    out: Path, per_seed: pd.DataFrame, summary: pd.DataFrame, episodes: pd.DataFrame
+    out: Path,
+    per_seed: pd.DataFrame,
+    summary: pd.DataFrame,
+    episodes: pd.DataFrame,
+    ylabel: str = "tracking MSE",
 ) -> None:
     (out / "figures").mkdir(parents=True, exist_ok=True)
     per_seed.to_parquet(out / "per_seed.parquet", index=False)
     summary.to_parquet(out / "summary.parquet", index=False)
-    for name, fig in episode_figures(episodes).items():
+    for name, fig in episode_figures(episodes, ylabel).items():
         fig.savefig(out / "figures" / f"{name}.png", dpi=110)
     (out / "summary.md").write_text(summary_markdown(summary))
 
@@ -444,7 +448,11 @@ def _finish_sweep(
     summary = summarize(per_seed)
     key = sweep_key(branches)
     out = get_settings().data_dir / "sweeps" / key
-    _write_outputs(out, per_seed, summary, pd.concat(episodes, ignore_index=True))
+    from ilcirl_core.figures import tracking_label
+    from ilcirl_core.plant_registry import build_plant
+
+    ylabel = tracking_label(build_plant(branches[0].cfg.plant))  # the scenarios share the plant
+    _write_outputs(out, per_seed, summary, pd.concat(episodes, ignore_index=True), ylabel)
     wall = time.perf_counter() - asked.t0
     states = {
         f"{b.scenario}/seed{b.seed}": {n: STATE_NAMES[src] for n, src in srcs.items()}

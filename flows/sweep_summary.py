@@ -198,8 +198,9 @@ def branch_rows(
     return df
 
 
-def episode_figures(episodes: pd.DataFrame) -> dict[str, Figure]:
-    """Tracking MSE per episode for each scenario (median and IQR over seeds, per method)."""
+def episode_figures(episodes: pd.DataFrame, ylabel: str = "tracking MSE") -> dict[str, Figure]:
+    """Tracking MSE per episode for each scenario (median and IQR over seeds, per method),
+    its axis labelled ``ylabel`` (the tracked state and its unit)."""
     from ilcirl_core.plotting import metric_curves
 
     figs = {}
@@ -216,7 +217,7 @@ def episode_figures(episodes: pd.DataFrame) -> dict[str, Figure]:
             x="episode",
             group="method",
             title=f"{sc}: tracking MSE per episode (median, IQR over {g['seed'].nunique()} seeds)",
-            ylabel="tracking MSE",
+            ylabel=ylabel,
         )
     return figs
 
