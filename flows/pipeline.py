@@ -194,7 +194,7 @@ def pipeline(  # long: its docstring; the flow is one sequence of stages
     tracker.check()
     plan_text = ", ".join(f"{n}: {_ACTION_WORDS[a]}" for n, a in actions.items())
     logger.info("pipeline for config %r (hash %s): %s", cfg.name, cfg.config_hash(), plan_text)
-    parent = start_parent(tracker, cfg, config_path, flow_run.id)
+    parent = start_parent(tracker, cfg, config_path, flow_run.id, stages)
     manifests: dict[str, Manifest | None] = {}
     report: dict[str, dict[str, str]] = {}
     side, workers = _side_by_side(stages, actions, keys, store)

@@ -33,15 +33,21 @@ NO_FLOW_RUN = "none (every stage from the store, no Prefect server)"
 
 
 def start_parent(
-    tracker: Tracker, cfg: ExperimentConfig, config_path: str, flow_run_id: object
+    tracker: Tracker,
+    cfg: ExperimentConfig,
+    config_path: str,
+    flow_run_id: object,
+    stages: Sequence[Stage] = (),
 ) -> str:
-    """The pipeline's MLflow parent run (config, hash, git commit, Prefect flow run)."""
+    """The pipeline's MLflow parent run (config, hash, git commit, Prefect flow run), named
+    and tagged ``study`` as the exploration study or the pipeline, as ``stages`` make it."""
+    study = "exploration" if any(st.spec.name == "exploration" for st in stages) else "pipeline"
     return tracker.start_pipeline(
         config=cfg.model_dump(mode="json"),
         config_hash=cfg.config_hash(),
         flow_run_id=str(flow_run_id),
-        run_name=f"pipeline-{cfg.name}",
-        tags={"config_name": cfg.name, "config_path": str(config_path)},
+        run_name=f"{study}-{cfg.name}",
+        tags={"config_name": cfg.name, "config_path": str(config_path), "study": study},
     )
 
 
@@ -152,7 +158,7 @@ def run_from_store(
     cfg = load_config(resolve_config_path(config_path), list(overrides))
     keys = stage_keys(stages, cfg)
     store, tracker = default_store(), Tracker()
-    parent = start_parent(tracker, cfg, config_path, NO_FLOW_RUN)
+    parent = start_parent(tracker, cfg, config_path, NO_FLOW_RUN, stages)
     manifests: dict[str, Manifest] = {}
     report: dict[str, dict[str, str]] = {}
     try:

@@ -397,3 +397,19 @@ def test_a_bad_progress_mode_is_refused_before_anything_computes(
     with pytest.raises(ConfigError, match=r"ILCIRL_PROGRESS='bars': not a progress mode; the"):
         run_stage(COUNTING, cfg, {}, store=store)
     assert store.keys("counting") == []
+
+
+def test_the_parent_run_says_whether_it_is_the_pipeline_or_the_exploration(
+    cfg: ExperimentConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from flows.registry import EXPLORATION, PIPELINE, load_stages
+    from flows.store_run import start_parent
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    monkeypatch.setenv("ILCIRL_MLFLOW_ARTIFACTS", str(tmp_path / "mlruns"))
+    tracker = Tracker()
+    for names, study in ((PIPELINE, "pipeline"), (EXPLORATION, "exploration")):
+        run_id = start_parent(tracker, cfg, str(QUICK), "none", load_stages(names))
+        run = tracker.client.get_run(run_id)
+        assert run.data.tags["study"] == study and run.data.tags["kind"] == "pipeline"
+        assert run.info.run_name == f"{study}-{cfg.name}"
