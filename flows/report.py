@@ -106,6 +106,19 @@ def stages_from_run(run_id: str) -> tuple[dict[str, Any], list[StageEntry], str,
         )
     runs = client.search_runs([exp.experiment_id], "tags.kind = 'pipeline'", max_results=5000)
     match = [r for r in runs if r.info.run_id.startswith(run_id)]
+    if not match:
+        others = client.search_runs(
+            [exp.experiment_id], "tags.kind != 'pipeline'", max_results=5000
+        )
+        kinds = sorted(
+            {r.data.tags.get("kind", "?") for r in others if r.info.run_id.startswith(run_id)}
+        )
+        if kinds:
+            raise ReportError(
+                f"run {run_id!r} is a {' or '.join(kinds)} run, not a pipeline run; a report "
+                "is of a pipeline run (a sweep's summary is data/sweeps/<key>/summary.md, "
+                "named in its log)"
+            )
     if len(match) != 1:
         raise ReportError(
             f"run {run_id!r} matches {len(match)} pipeline runs; give the id "

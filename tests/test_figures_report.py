@@ -218,3 +218,17 @@ def test_report_regenerates_from_artifacts_alone(tmp_path: Path, monkeypatch, ca
     assert other.parent == folder and other.name != into.name
     (warning,) = [r.getMessage() for r in caplog.records if r.name == "ilcirl.report"]
     assert warning.startswith("3 of 7 stages are not in the artifact store (online, baseline,")
+
+
+def test_a_report_of_a_sweep_run_says_what_the_run_is(tmp_path: Path, monkeypatch):
+    from flows.report import ReportError, build_report
+    from tasks.tracking import Tracker
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    monkeypatch.setenv("ILCIRL_MLFLOW_ARTIFACTS", str(tmp_path / "mlruns"))
+    tracker = Tracker()
+    run = tracker.client.create_run(tracker.experiment_id(), tags={"kind": "sweep"})
+    with pytest.raises(ReportError, match="is a sweep run, not a pipeline run"):
+        build_report(run.info.run_id[:10])
+    with pytest.raises(ReportError, match="matches 0 pipeline runs"):
+        build_report("0123456789abcdef")
