@@ -409,6 +409,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             _exit_now(code)
         return code
     except KeyboardInterrupt:
+        computes = args.command in ("run", "explore", "sweep")
+        left = " (what was stored stays in the store; the next run computes the rest)"
+        print(f"ilcirl {args.command}: interrupted{left if computes else ''}", file=sys.stderr)
         return 130
     except errors as err:
         print(f"ilcirl {args.command}: {err}", file=sys.stderr)

@@ -25,7 +25,8 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import CancelledError, Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import TYPE_CHECKING, Any
 
 from ilcirl_core.parallel import die_with_parent, one_blas_thread
@@ -227,9 +228,13 @@ class StagePool:
             self._jobs[job] = inbox
         try:
             with self._turns.take(self.priorities.get(name, 0.0)):
-                fut: Future[Any] = self._pool.submit(
-                    _compute_in_worker, job, name, cfg, _plain(tables), _plain(blobs)
-                )
+                try:
+                    fut: Future[Any] = self._pool.submit(
+                        _compute_in_worker, job, name, cfg, _plain(tables), _plain(blobs)
+                    )
+                except RuntimeError as err:  # the pool shut down meanwhile
+                    self._raise_if_stopped(name, err)
+                    raise
                 while True:
                     try:
                         progress(*inbox.get(timeout=0.2))
@@ -238,10 +243,21 @@ class StagePool:
                             break
                 while not inbox.empty():
                     progress(*inbox.get())
-                return fut.result()
+                try:
+                    return fut.result()
+                except (BrokenProcessPool, CancelledError) as err:
+                    self._raise_if_stopped(name, err)
+                    raise
         finally:
             with self._lock:
                 self._jobs.pop(job, None)
+
+    def _raise_if_stopped(self, name: str, err: BaseException) -> None:
+        """Raise :class:`StagePoolStopped` for ``err`` if the pool was closed (the run is
+        stopping: the stage is not at fault)."""
+        if self._closed.is_set():
+            msg = f"{name}: not computed, the run's stage processes were stopped"
+            raise StagePoolStopped(msg) from err
 
     def defer(self, fn: Callable[[], object], what: str) -> None:
         """Run ``fn`` in the logging thread; :meth:`finish_logging` waits for it."""
@@ -295,6 +311,11 @@ class StagePool:
         self._logging.shutdown(wait=True)
         self._relay.join(timeout=1.0)
         self._progress.close()
+
+
+class StagePoolStopped(RuntimeError):
+    """A stage's computation ended because the run is stopping (interrupted, or failing
+    elsewhere) and its stage processes were stopped."""
 
 
 def _warm_logging_imports() -> None:

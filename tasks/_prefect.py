@@ -15,6 +15,7 @@ from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 from ilcirl_core.config import ExperimentConfig
+from tasks._pool import StagePoolStopped
 from tasks._run import run_stage
 from tasks._stage import Source, StageSpec, default_store
 from tasks.prefect_artifacts import (
@@ -166,17 +167,22 @@ def stage_state(
             tracker = Tracker(replace(get_settings(), mlflow_tracking_uri=services.tracking_uri))
     store = store or default_store()
     progress = ProgressArtifact(artifact_key(cfg.name, spec.name, "progress"), spec.name)
-    run = run_stage(
-        spec,
-        cfg,
-        upstream,
-        store=store,
-        refresh=refresh,
-        tracker=tracker,
-        parent_run_id=parent_run_id,
-        on_progress=progress,
-        isolate=isolate,
-    )
+    try:
+        run = run_stage(
+            spec,
+            cfg,
+            upstream,
+            store=store,
+            refresh=refresh,
+            tracker=tracker,
+            parent_run_id=parent_run_id,
+            on_progress=progress,
+            isolate=isolate,
+        )
+    except StagePoolStopped as stopped:  # the run is stopping: a state, not a traceback
+        from prefect.states import Cancelled
+
+        return Cancelled(message=str(stopped))
     progress.finish()
     publish_stage_artifacts(cfg.name, run.manifest, run.source, store)
     key = run.manifest["key"]

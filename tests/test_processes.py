@@ -131,6 +131,33 @@ def test_kill_9_of_the_main_process_leaves_no_server_and_the_next_run_marks_it(
     )
 
 
+def test_an_interrupt_of_the_main_process_alone_stops_the_run_without_tracebacks(
+    tmp_path: Path, started: list[subprocess.Popen[str]]
+) -> None:
+    """SIGINT to the main process only (a scheduler's stop, ``kill -INT``), not its group:
+    the stage processes it stops end their stages as cancelled, not as failures with a
+    traceback each, and the next run computes what is missing."""
+    data = tmp_path / "data"
+    cmd = [str(ILCIRL), "run", "--config", str(QUICK), *SMALL]
+    proc = subprocess.Popen(
+        cmd,
+        env=_env(data),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # not inherited ignored
+    )
+    started.append(proc)
+    _lines_until(proc, r"computing in a stage process", 180)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, out[-3000:]
+    assert "Traceback" not in out and "BrokenProcessPool" not in out, out[-3000:]
+    assert "the run's stage processes were stopped" in out and "interrupted" in out
+    again = subprocess.run(cmd, env=_env(data), capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+
+
 def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
