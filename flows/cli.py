@@ -55,7 +55,7 @@ def cron_schedule(cron: str, timezone: str | None = None) -> Any:
     if timezone is not None:
         try:
             zoneinfo.ZoneInfo(timezone)
-        except (zoneinfo.ZoneInfoNotFoundError, ValueError):
+        except (zoneinfo.ZoneInfoNotFoundError, ValueError, OSError):  # OSError: a folder
             raise UsageError(
                 f"--timezone {timezone!r} is not an IANA timezone name (e.g. 'UTC', "
                 "'Europe/Berlin', 'America/New_York')"

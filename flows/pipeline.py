@@ -168,7 +168,7 @@ def pipeline(  # long: its docstring; the flow is one sequence of stages
     only
         Run only this stage (its upstream artifacts must be in the store).
     refresh
-        Recompute this stage and all stages after it.
+        Recompute this stage and every stage that depends on it.
     until
         Stop after this stage.
     stage_names

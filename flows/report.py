@@ -152,7 +152,7 @@ def _table(df: pd.DataFrame, max_rows: int = 60) -> str:
     The columns' name is dropped (a pivot's ``method``, say): ``to_html`` would print it
     as a header over an empty column.
     """
-    df = df.head(max_rows).rename_axis(columns=[None] * df.columns.nlevels)
+    df = df.head(max_rows).set_axis(df.columns.set_names([None] * df.columns.nlevels), axis=1)
     return df.to_html(
         index=False, float_format=lambda v: f"{v:.4g}", border=0, classes="tbl", na_rep="–"
     )

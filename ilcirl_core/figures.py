@@ -114,7 +114,7 @@ def _annotate_3d(fig: Figure, traj: pd.DataFrame, episode_col: str) -> Figure:
     ]
     if bounds:
         bounds[0].set_label("bounds" if len(bounds) > 1 else "bound")
-    if any(not ln.get_label().startswith("_") for ln in ax.lines):
+    if any(not str(ln.get_label()).startswith("_") for ln in ax.lines):
         ax.legend(loc="upper left")
     lo = float(traj[episode_col].min())
     hi = max(float(traj[episode_col].max()), lo + 1)
@@ -284,13 +284,13 @@ def _imitation_figure(
     if comparison is not None and "imitation_mae" in comparison:
         # the initial policy's error is close to PPO's: a line style of its own
         styles = {"init": ("0.4", "-."), "ppo": ("C0", ":"), "bc": ("C1", ":")}
-        for i, row in enumerate(comparison.itertuples()):
-            colour, ls = styles.get(str(row.method), (f"C{i + 2}", ":"))
+        for i, row in enumerate(comparison.to_dict("records")):
+            colour, ls = styles.get(str(row["method"]), (f"C{i + 2}", ":"))
             ax.axhline(
-                float(row.imitation_mae),
+                float(row["imitation_mae"]),
                 color=colour,
                 ls=ls,
-                label=f"held-out: {PRETRAIN_METHODS.get(str(row.method), row.method)}",
+                label=f"held-out: {PRETRAIN_METHODS.get(str(row['method']), row['method'])}",
             )
     one_unit = plant.nu == 1 and plant.input_scale is None
     unit = plant.units.get(plant.input_names[0], "") if plant.nu == 1 else ""

@@ -86,6 +86,7 @@ def test_serve_without_a_prefect_server_explains_what_to_start(
     ("flags", "needle"),
     [
         (["--timezone", "Mars/Olympus"], "--timezone 'Mars/Olympus' is not an IANA timezone"),
+        (["--timezone", "America"], "--timezone 'America' is not an IANA timezone"),  # a folder
         (["--cron", "61 * * * *"], "--cron '61 * * * *' is not a valid cron expression"),
     ],
 )

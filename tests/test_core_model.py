@@ -118,6 +118,13 @@ def test_a_key_given_twice_is_refused_and_a_missing_config_names_the_shipped_one
     nested.write_text("ilc:\n  batches: 5\n  batches: 3\n")
     with pytest.raises(ConfigError, match="the key 'batches' is given twice"):
         load_config(nested)
+    merged = tmp_path / "merged.yaml"  # a YAML merge is not a key given twice
+    merged.write_text("ilc:\n  <<: {batches: 5, mode: b2b}\n  batches: 3\n")
+    assert (load_config(merged).ilc.batches, load_config(merged).ilc.mode) == (3, "b2b")
+    unhashable = tmp_path / "unhashable.yaml"
+    unhashable.write_text("? [a, b]\n: 1\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(unhashable)
     with pytest.raises(ConfigError, match=r"did you mean .*configs/quick.yaml'\?"):
         load_config(tmp_path / "quick")
     with pytest.raises(ConfigError, match=r"the configs shipped are \[.*'paper.yaml'"):

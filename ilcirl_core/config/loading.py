@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Hashable
 from pathlib import Path
 from typing import Annotated, Any, Union, get_args, get_origin
 
@@ -181,7 +182,11 @@ class _UniqueKeyLoader(yaml.SafeLoader):
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: dict[Any, yaml.Mark] = {}
         for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # `<<:` merges; an explicit key wins
+                continue
             key = self.construct_object(key_node, deep=deep)
+            if not isinstance(key, Hashable):  # PyYAML's own error says so
+                continue
             if key in seen:
                 raise yaml.constructor.ConstructorError(
                     "while reading a mapping",

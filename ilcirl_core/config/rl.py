@@ -10,7 +10,7 @@ from pydantic import AfterValidator, Field, model_validator
 
 from ilcirl_core.config.sections import _Frozen
 
-_V = TypeVar("_V")
+_V = TypeVar("_V", int, float)
 
 
 def _distinct(values: tuple[_V, ...]) -> tuple[_V, ...]:

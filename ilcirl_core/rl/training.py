@@ -34,7 +34,8 @@ class EpisodeCollector(BaseCallback):
     Parameters
     ----------
     total
-        Episodes to run; training stops as soon as the last one ends.
+        Episodes to run; training stops when the last one ends (after the PPO update, if it
+        completes a rollout; see Notes).
     progress
         Optional ``(done, total)`` callback.
     offset, grand_total
@@ -146,8 +147,9 @@ def train_episodes(
 ) -> EpisodeCollector:
     """Train ``agent`` on its env for exactly ``episodes`` episodes.
 
-    ``on_episode(n)`` runs after the ``n``-th finished episode, inside the rollout (see
-    :class:`EpisodeCollector`); it must not touch the agent's training state.
+    ``on_episode(n)`` runs after the ``n``-th finished episode: inside the rollout, or after
+    the PPO update when that episode completes a rollout (:class:`EpisodeCollector`); it
+    must not touch the agent's training state.
 
     Returns
     -------
