@@ -7,12 +7,9 @@ bounds come from the plant (:class:`ilcirl_core.plant.BatchPlant`).
 
 from __future__ import annotations
 
-import matplotlib as mpl
 import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
-from matplotlib.cm import ScalarMappable
-from matplotlib.colors import Normalize, same_color
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
@@ -28,8 +25,6 @@ STEP_LABELS = {
     "u": "applied input u",
     "u_ilc": "informer input u_ILC",
 }
-#: the colormap :func:`~ilcirl_core.plotting.trajectory_3d` colours batches / episodes with
-BATCH_CMAP = "viridis"
 #: line style, marker and marker fill of each evaluation mode (coinciding curves stay visible)
 EVAL_STYLES = {
     "fused": ("-", "o", "full"),
@@ -89,7 +84,7 @@ def _state_3d(
     episode_col: str,
     title: str,
 ) -> Figure:
-    fig = trajectory_3d(
+    return trajectory_3d(
         traj,
         name,
         label=plant.label(name),
@@ -99,30 +94,6 @@ def _state_3d(
         title=title,
         time_label=time_label(plant),
     )
-    return _annotate_3d(fig, traj, episode_col)
-
-
-def _annotate_3d(fig: Figure, traj: pd.DataFrame, episode_col: str) -> Figure:
-    """A legend entry for the bound planes and a colour bar of the batch / episode index.
-
-    :func:`~ilcirl_core.plotting.trajectory_3d` colours batch ``k`` with :data:`BATCH_CMAP`
-    at ``(k - first) / (last - first)`` and draws each bound as a red dotted rectangle.
-    """
-    ax = fig.axes[0]
-    bounds = [
-        ln for ln in ax.lines if ln.get_linestyle() == ":" and same_color(ln.get_color(), "r")
-    ]
-    if bounds:
-        bounds[0].set_label("bounds" if len(bounds) > 1 else "bound")
-    if any(not str(ln.get_label()).startswith("_") for ln in ax.lines):
-        ax.legend(loc="upper left")
-    lo = float(traj[episode_col].min())
-    hi = max(float(traj[episode_col].max()), lo + 1)
-    mappable = ScalarMappable(Normalize(lo, hi), mpl.colormaps[BATCH_CMAP])
-    bar = fig.colorbar(mappable, ax=ax, shrink=0.5, pad=0.1, label=episode_col)
-    bar.locator = MaxNLocator(integer=True)
-    bar.update_ticks()
-    return fig
 
 
 def _records_3d(
@@ -148,7 +119,7 @@ def _records_3d(
             title=title + (f" ({name})" if plant.nu > 1 else ""),
             time_label=time_label(plant),
         )
-        figs[f"{prefix}{suffix}_3d"] = _annotate_3d(fig, traj, "episode")
+        figs[f"{prefix}{suffix}_3d"] = fig
     return figs
 
 

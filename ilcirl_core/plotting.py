@@ -11,6 +11,8 @@ from collections.abc import Sequence
 import matplotlib as mpl
 import numpy as np
 import pandas as pd
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
@@ -47,7 +49,8 @@ def trajectory_3d(  # long: its numpydoc docstring
     reference
         Reference trajectory over the same time grid, drawn in black at every batch's front.
     bounds
-        Constraint bounds drawn as planes' edges (finite values only).
+        Constraint bounds drawn as planes' edges (finite values only), in the legend as
+        "bound(s)"; a colour bar says which colour is which batch / episode.
     title
         Figure title.
     time_label
@@ -77,21 +80,27 @@ def trajectory_3d(  # long: its numpydoc docstring
         n = min(len(ref), len(t_all))
         ax.plot(t_all[:n], np.full(n, eps.max()), ref[:n], "k--", lw=1.6, label="reference")
         ax.plot(t_all[:n], np.full(n, eps.min()), ref[:n], "k--", lw=0.8)
-    for b in [b for b in (bounds or ()) if np.isfinite(b)]:
+    finite = [b for b in (bounds or ()) if np.isfinite(b)]
+    for i, b in enumerate(finite):
         ax.plot(
             [t_all[0], t_all[-1], t_all[-1], t_all[0], t_all[0]],
             [eps.min(), eps.min(), eps.max(), eps.max(), eps.min()],
             [b] * 5,
             "r:",
             lw=1.0,
+            label=("bounds" if len(finite) > 1 else "bound") if i == 0 else None,
         )
     ax.set_xlabel(time_label)
     ax.set_ylabel(episode_col)
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # batches and episodes count
     ax.set_zlabel(label)
     ax.set_title(title or f"{label} over {episode_col}es")
-    if reference is not None:
+    if reference is not None or finite:
         ax.legend(loc="upper left")
+    bar = fig.colorbar(ScalarMappable(Normalize(lo, hi), cmap), ax=ax, shrink=0.5, pad=0.1)
+    bar.set_label(episode_col)  # the lines' colour: which batch / episode
+    bar.locator = MaxNLocator(integer=True)
+    bar.update_ticks()
     ax.view_init(elev=24, azim=-60)
     return fig
 
