@@ -299,7 +299,8 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
     # the second fresh data folder's Prefect database: a copy of the one the first migrated
     assert "Prefect database: a copy of the migrated empty one" not in logs["1"]
     assert "Prefect database: a copy of the migrated empty one" in logs["2"]
-    side = "computing ['baseline', 'compare', 'ilc_study', 'online', 'pretrain'] side by side"
+    # the stages beside another, in the pipeline's order
+    side = "computing ['ilc_study', 'pretrain', 'online', 'baseline', 'compare'] side by side"
     assert f"{side} in 2 processes" in logs["2"]
     spans = _intervals(logs["2"])
     assert {"ilc_study", "pretrain", "online", "baseline", "compare"} <= set(spans)
