@@ -132,7 +132,8 @@ def window_stats(episodes: pd.DataFrame, by: Sequence[str], metrics: Sequence[st
 
     For each seed the metric is averaged over the window (:data:`WINDOWS`: the first
     episode, the first 10, the last 100); the table gives the mean, standard deviation
-    (ddof 0), min and max of those per-seed values and the number of seeds.
+    (ddof 0), min and max of those per-seed values, the number of seeds and the episodes
+    the window held (fewer than its name says in a short run, where the windows overlap).
     """
     rows: list[dict[str, Any]] = []
     by = list(by)
@@ -142,11 +143,12 @@ def window_stats(episodes: pd.DataFrame, by: Sequence[str], metrics: Sequence[st
             if metric not in grp:
                 continue
             for wname, n in WINDOWS:
-                vals = []
+                vals, held = [], []
                 for _, g in grp.groupby("seed", sort=True):
                     g = g.sort_values("episode")
                     w = g.head(n) if n > 0 else g.tail(-n)
                     vals.append(float(w[metric].mean()))
+                    held.append(len(w))
                 v = np.asarray(vals)
                 rows.append(
                     {
@@ -158,6 +160,7 @@ def window_stats(episodes: pd.DataFrame, by: Sequence[str], metrics: Sequence[st
                         "min": float(v.min()),
                         "max": float(v.max()),
                         "n_seeds": len(v),
+                        "episodes": min(held),
                     }
                 )
     return pd.DataFrame(rows)

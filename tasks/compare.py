@@ -57,7 +57,8 @@ def _report(tables: Mapping[str, pd.DataFrame]) -> list[tuple[str, pd.DataFrame]
         return []
     comp = tables["comparison"]
     comp = comp[comp["metric"].isin(_HEADLINE_METRICS)]
-    wide = comp.pivot_table(index=["metric", "window"], columns="method", values="mean")
+    held = ["episodes"] if "episodes" in comp else []  # the episodes each window held
+    wide = comp.pivot_table(index=["metric", "window", *held], columns="method", values="mean")
     out = [("IL-CIRL vs plain PPO vs informer alone (mean over seeds)", wide.reset_index())]
     ev = tables.get("evaluation")
     if ev is not None and len(ev):
@@ -69,7 +70,7 @@ def _report(tables: Mapping[str, pd.DataFrame]) -> list[tuple[str, pd.DataFrame]
 
 SPEC = StageSpec(
     name="compare",
-    version=2,
+    version=3,
     reads=(),
     upstream=("online", "baseline"),
     compute=_compute,

@@ -359,6 +359,14 @@ def test_window_stats_hand_computed():
     assert comp.loc["first_10", "std"] == pytest.approx(2.25)
     assert comp.loc["last_100", "mean"] == pytest.approx(8.25)
     assert (comp["n_seeds"] == 2).all()
+    # the episodes each window held: 12 episodes cannot fill the last 100
+    assert comp["episodes"].to_dict() == {"first_1": 1, "first_10": 10, "last_100": 12}
+    short = metrics.window_stats(eps[eps["episode"] <= 6], ["method"], ["mse_tracked"])
+    assert short.set_index("window")["episodes"].to_dict() == {
+        "first_1": 1,
+        "first_10": 6,
+        "last_100": 6,
+    }
 
 
 def test_ppo_diagnostics_are_kept_per_update(cfg, online):
