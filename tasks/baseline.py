@@ -30,7 +30,7 @@ def _figures(out: StageOutput, cfg: ExperimentConfig, upstream: Upstream) -> dic
 
 SPEC = StageSpec(
     name="baseline",
-    version=3,
+    version=4,
     reads=STAGE_READS["baseline"],
     upstream=("rto", "ltv"),
     compute=_compute,

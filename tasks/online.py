@@ -55,7 +55,7 @@ def _track(
 
 SPEC = StageSpec(
     name="online",
-    version=3,
+    version=4,
     reads=STAGE_READS["online"],
     upstream=("rto", "ltv", "pretrain"),
     compute=_compute,
