@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 from flows.registry import resolve_config_path
 from ilcirl_core.config import ExperimentConfig, canonical_json, load_config
+from ilcirl_core.config.sections import repeated
 from ilcirl_core.plant_registry import plant_entry
 
 
@@ -54,7 +55,7 @@ def branch_configs(
     if negative:
         raise SweepError(f"seeds {negative}: a seed is an integer >= 0")
     for name, given in (("seed", [int(s) for s in seeds]), ("scenario", list(scenarios))):
-        twice = sorted({g for g in given if given.count(g) > 1}, key=str)
+        twice = repeated(given)
         if twice:  # the same branch twice would count as two seeds in the statistics
             raise SweepError(f"{name}(s) {twice} given more than once; give each once")
     path = resolve_config_path(config_path)

@@ -14,7 +14,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from ilcirl_core.plant import BatchPlant
-from ilcirl_core.plotting import MARKED_POINTS, STYLES, metric_curves, trajectory_3d
+from ilcirl_core.plotting import MARKED_POINTS, STYLES, median_band, metric_curves, trajectory_3d
 
 #: states of one unit share a panel of the nominal figure unless their peaks differ more
 PANEL_RANGE_RATIO = 20.0
@@ -110,7 +110,7 @@ def _records_3d(
     figs = {}
     for name in plant.input_names:
         suffix = f"_{name}" if plant.nu > 1 else ""
-        fig = trajectory_3d(
+        figs[f"{prefix}{suffix}_3d"] = trajectory_3d(
             traj,
             f"{key}_{name}",
             label=_step_label(plant, key, name),
@@ -119,7 +119,6 @@ def _records_3d(
             title=title + (f" ({name})" if plant.nu > 1 else ""),
             time_label=time_label(plant),
         )
-        figs[f"{prefix}{suffix}_3d"] = fig
     return figs
 
 
@@ -457,11 +456,12 @@ def _evaluation_line(
 ) -> None:
     """One median line (and IQR band over seeds) of ``mse_tracked`` against the episode."""
     ls, marker, fill = style
-    stats = g.groupby("train_episode")["mse_tracked"]
-    med = stats.median()
-    ax.plot(
-        med.index,
-        med.to_numpy(),
+    median_band(
+        ax,
+        g,
+        "train_episode",
+        "mse_tracked",
+        band_alpha=0.15,
         color=colour,
         ls=ls,
         lw=1.5,
@@ -469,17 +469,9 @@ def _evaluation_line(
         marker=marker,
         ms=4 if fill == "full" else 7,  # a hollow marker around a filled one
         fillstyle=fill,
-        markevery=max(1, len(med) // MARKED_POINTS),
+        markevery=max(1, g["train_episode"].nunique() // MARKED_POINTS),
         label=label,
     )
-    if g["seed"].nunique() > 1:
-        ax.fill_between(
-            med.index,
-            stats.quantile(0.25).to_numpy(),
-            stats.quantile(0.75).to_numpy(),
-            color=colour,
-            alpha=0.15,
-        )
 
 
 def exploration_figure(per_seed: pd.DataFrame, plant: BatchPlant) -> Figure:

@@ -7,10 +7,12 @@ headless. :mod:`ilcirl_core.figures` builds each stage's figures from these.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import matplotlib as mpl
 import numpy as np
 import pandas as pd
+from matplotlib.axes import Axes
 from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
@@ -105,6 +107,24 @@ def trajectory_3d(  # long: its numpydoc docstring
     return fig
 
 
+def median_band(
+    ax: Axes, g: pd.DataFrame, x: str, value: str, band_alpha: float = 0.25, **line: Any
+) -> None:
+    """``value``'s median over seeds against ``x`` as a line (``line``: its style), and with
+    several seeds (a ``seed`` column) the interquartile range as a band of its colour."""
+    stats = g.groupby(x)[value]
+    med = stats.median()
+    (drawn,) = ax.plot(med.index, med.to_numpy(), **line)
+    if "seed" in g.columns and g["seed"].nunique() > 1:
+        ax.fill_between(
+            med.index,
+            stats.quantile(0.25).to_numpy(),
+            stats.quantile(0.75).to_numpy(),
+            color=drawn.get_color(),
+            alpha=band_alpha,
+        )
+
+
 def metric_curves(
     metrics: pd.DataFrame,
     metric: str,
@@ -124,24 +144,18 @@ def metric_curves(
     ax = fig.add_subplot()
     sub = metrics[metrics["metric"] == metric]
     for i, (name, g) in enumerate(sub.groupby(group, sort=False)):
-        stats = g.groupby(x)["value"]
-        med = stats.median()
-        ax.plot(
-            med.index,
-            med.to_numpy(),
+        many = g[x].nunique() > MARKED_POINTS
+        median_band(
+            ax,
+            g,
+            x,
+            "value",
             lw=1.5,
             ls=STYLES[i % len(STYLES)],
-            marker="o" if len(med) <= MARKED_POINTS else None,
+            marker=None if many else "o",
             ms=3,
             label=str(name),
         )
-        if "seed" in g.columns and g["seed"].nunique() > 1:
-            ax.fill_between(
-                med.index,
-                stats.quantile(0.25).to_numpy(),
-                stats.quantile(0.75).to_numpy(),
-                alpha=0.25,
-            )
     if logy and (sub["value"] > 0).all():
         ax.set_yscale("log")
     ax.set_xlabel(x)

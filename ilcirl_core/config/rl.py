@@ -8,7 +8,7 @@ from typing import Annotated, Literal, TypeVar
 
 from pydantic import AfterValidator, Field, model_validator
 
-from ilcirl_core.config.sections import _Frozen
+from ilcirl_core.config.sections import _Frozen, repeated
 
 _V = TypeVar("_V", int, float)
 
@@ -16,7 +16,7 @@ _V = TypeVar("_V", int, float)
 def _distinct(values: tuple[_V, ...]) -> tuple[_V, ...]:
     """Reject a value given twice: the stages group their rows by it, so a repeat would
     merge two copies of one run into one group."""
-    twice = sorted({v for v in values if values.count(v) > 1})
+    twice = repeated(values)
     if twice:
         raise ValueError(f"{twice} given more than once; give each value once")
     return values

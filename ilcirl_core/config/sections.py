@@ -3,6 +3,7 @@ disturbances and the hierarchical ILC (stages 1-3); their shared frozen base mod
 
 from __future__ import annotations
 
+from collections.abc import Hashable, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -11,6 +12,11 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 class ConfigError(ValueError):
     """A configuration value is invalid; the message names field, value and allowed range."""
+
+
+def repeated(values: Sequence[Hashable]) -> list[Hashable]:
+    """The values given more than once, each once, in the order of their first repeat."""
+    return list(dict.fromkeys(v for i, v in enumerate(values) if v in values[:i]))
 
 
 class _Frozen(BaseModel):
