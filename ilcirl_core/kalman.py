@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.linalg import blas, lapack
 
-from ilcirl_core.plant import FloatArray
+from ilcirl_core.plant import FloatArray, IndexArray
 
 
 class KalmanUpdate(NamedTuple):
@@ -120,7 +120,7 @@ def kf_update(
 
 
 def kf_update_selected(
-    x: FloatArray, P: FloatArray, idx: FloatArray, e: FloatArray, R: FloatArray
+    x: FloatArray, P: FloatArray, idx: IndexArray, e: FloatArray, R: FloatArray
 ) -> KalmanUpdate:
     """:func:`kf_update` for a measurement map that selects entries ``idx`` of ``x``.
 
@@ -163,7 +163,7 @@ class SymmetricCovariance:
         up = np.triu(self.U)
         return up + np.triu(self.U, 1).T
 
-    def columns(self, idx: FloatArray) -> FloatArray:
+    def columns(self, idx: IndexArray) -> FloatArray:
         """``P[:, idx]`` read from the upper triangle, Fortran-ordered ``(n, len(idx))``."""
         U = self.U
         C = np.empty((self.n, len(idx)), order="F")
@@ -176,7 +176,7 @@ class SymmetricCovariance:
         """``P ← P + α V Vᵀ`` for ``V`` of shape ``(n, k)`` (Eq. 36 with ``V = V(t)``)."""
         blas.dsyrk(alpha, V, beta=1.0, c=self.U, lower=0, overwrite_c=1)
 
-    def update_selected(self, x: FloatArray, idx: FloatArray, e: FloatArray, R: FloatArray) -> None:
+    def update_selected(self, x: FloatArray, idx: IndexArray, e: FloatArray, R: FloatArray) -> None:
         """Measurement update, in place, for a map that selects ``x[idx]`` (Eqs. 37-41).
 
         Parameters

@@ -26,6 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+#: positions into an array (the entries a measurement selects, say)
+IndexArray = NDArray[np.intp]
 
 
 @dataclass(frozen=True)

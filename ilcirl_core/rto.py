@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import cast
 
 import casadi as ca
 import numpy as np
@@ -88,7 +89,7 @@ def _objective(plant: BatchPlant, X: ca.MX, U: ca.MX) -> ca.MX:
     )
     for j, sp, w, c in terms:
         J += w * (X[j, N] - sp) ** 2 + c * X[j, N]
-    return J
+    return cast(ca.MX, J)  # sum() starts from the integer 0; the terms make it an MX
 
 
 def solve_rto(  # long: its docstring; one NLP built and solved
