@@ -11,6 +11,7 @@ Commands (``ilcirl <command> --help`` for each)::
     ilcirl report RUN                  (HTML report of a run id or config, from the store)
     ilcirl sweep  --config configs/paper.yaml --seeds 0 1 2 --scenarios paper mismatch
                   [--workers 2 | --address tcp://host:8786]
+    ilcirl diff   OTHER_DATA_DIR [--stage S]   (the stored artifacts against another store's)
 
 State goes under the repository's ``data/`` (see ``tasks/settings.py`` for the environment
 variables that move it); the commands work from any working directory. Every run checks
@@ -328,6 +329,51 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _other_store(text: str) -> Any:
+    """The store ``ilcirl diff`` compares with: a data folder's, a folder's or a URL's."""
+    from tasks.store_url import open_store
+
+    folder = Path(text).expanduser()
+    if "://" not in text and not folder.is_dir():
+        raise UsageError(
+            f"diff {text!r}: no such folder; give a data folder, an artifact "
+            "folder or an s3:// store URL"
+        )
+    if (folder / "artifacts").is_dir():
+        folder = folder / "artifacts"
+    return open_store(folder if "://" not in text else text)
+
+
+def cmd_diff(args: argparse.Namespace) -> int:
+    """``ilcirl diff OTHER``: this store's artifacts against another's, key by key."""
+    from tasks._stage import default_store
+    from tasks.store_diff import diff_stores
+
+    other = _other_store(args.other)
+    store = default_store()
+    stages = args.stages or list(dict.fromkeys([*PIPELINE, *EXPLORATION]))
+    res = diff_stores(store, other, stages)
+    print(f"this store {store.root}, other {getattr(other, 'root', args.other)}")
+    for d in res.compared:
+        print(f"{d.stage:<12}{d.key[:12]:<15}{d.verdict}")
+        for line in d.differences:
+            print(f"{'':<27}{line}")
+    for where, keys in (("this store", res.only_a), ("the other", res.only_b)):
+        if keys:
+            print(f"only in {where}: " + ", ".join(f"{s} {k[:12]}" for s, k in keys))
+    for line in res.unreadable:
+        print(f"unreadable: {line}")
+    counts = {
+        v: sum(d.verdict == v for d in res.compared)
+        for v in ("identical", "timing only", "different")
+    }
+    print(f"{len(res.compared)} shared keys: " + ", ".join(f"{n} {v}" for v, n in counts.items()))
+    if not res.compared:
+        print("no key in both stores: their configs, code versions or upstream artifacts differ")
+        return 1
+    return 0 if res.same else 1
+
+
 COMMANDS = {
     "run": cmd_run,
     "status": cmd_status,
@@ -336,6 +382,7 @@ COMMANDS = {
     "report": cmd_report,
     "sweep": cmd_sweep,
     "explore": cmd_explore,
+    "diff": cmd_diff,
 }
 
 

@@ -121,6 +121,30 @@ def _add_service_commands(sub: Any) -> None:
     )
 
 
+def _add_diff_command(sub: Any) -> None:
+    p = sub.add_parser(
+        "diff",
+        help="compare the stored artifacts with another store's, key by key",
+        description="For every stage key both stores hold, say whether the artifacts are "
+        "identical, the same but for wall-clock times, or different (and what differs: "
+        "files, table columns with their largest difference, metrics). Keys only one store "
+        "holds are listed. Exits with 1 if a shared key differs or none is shared. Use it "
+        "to check that another commit, machine or worker count reproduces a run.",
+    )
+    p.add_argument(
+        "other",
+        help="the other store: a data folder (its artifacts/ is read), an artifact folder, "
+        "or an s3:// store URL",
+    )
+    p.add_argument(
+        "--stage",
+        dest="stages",
+        action="append",
+        choices=list(dict.fromkeys([*PIPELINE, *EXPLORATION])),
+        help="compare only this stage (repeatable; default: every stage)",
+    )
+
+
 def _add_sweep_command(sub: Any) -> None:
     p = sub.add_parser(
         "sweep",
@@ -176,4 +200,5 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_commands(sub)
     _add_service_commands(sub)
     _add_sweep_command(sub)
+    _add_diff_command(sub)
     return parser

@@ -41,6 +41,7 @@ def data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
         (["report"], "nothing is recomputed"),
         (["sweep"], "Dask"),
         (["explore"], "exploration.log_stds"),
+        (["diff"], "reproduces a run"),
     ],
 )
 def test_every_command_has_help(
@@ -104,6 +105,31 @@ def test_ui_binds_to_localhost_on_the_embedded_store(data_dir: Path) -> None:
     assert cmd[cmd.index("--host") + 1] == "127.0.0.1"
     assert cmd[cmd.index("--port") + 1] == "5123"
     assert cmd[cmd.index("--backend-store-uri") + 1] == f"sqlite:///{data_dir}/mlflow.db"
+
+
+def test_diff_exit_code_says_whether_the_shared_keys_agree(
+    data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    here, other = ArtifactStore(data_dir / "artifacts"), ArtifactStore(tmp_path / "o" / "artifacts")
+
+    def write(store: ArtifactStore, key: str, t_end: float, wall: float) -> None:
+        table = pd.DataFrame({"t": [0.0, t_end], "wall_s": [0.0, wall]})
+        out = StageOutput(tables={"trajectory": table})
+        store.write("rto", key, out, version=1, config={}, upstream={})
+
+    write(here, "a" * 64, 1.0, 0.5)
+    write(other, "b" * 64, 1.0, 0.5)
+    assert main(["diff", str(tmp_path / "o")]) == 1  # nothing shared: nothing confirmed
+    assert "no key in both stores" in capsys.readouterr().out
+    write(other, "a" * 64, 1.0, 0.7)
+    assert main(["diff", str(tmp_path / "o")]) == 0
+    out = capsys.readouterr().out
+    assert f"rto         {'a' * 12}   timing only" in out and "only in the other: rto bbbb" in out
+    write(other, "a" * 64, 2.0, 0.7)
+    assert main(["diff", str(tmp_path / "o" / "artifacts"), "--stage", "rto"]) == 1
+    assert "trajectory.parquet: t (1 rows, max |Δ| 1)" in capsys.readouterr().out
+    assert main(["diff", str(tmp_path / "nowhere")]) == 2
+    assert "no such folder" in capsys.readouterr().err
 
 
 def test_status_reports_cached_missing_and_corrupt(

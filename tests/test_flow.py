@@ -219,46 +219,6 @@ def test_two_processes_one_data_folder(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------- stages side by side
-#: wall-clock measurements (columns, metrics): the only outputs that differ between runs
-_TIMING = ("wall_s", "time_s")
-
-
-def _timing(name: str) -> bool:
-    return any(t in name for t in _TIMING)
-
-
-def _manifests(data: Path) -> dict[tuple[str, str], dict]:
-    import json
-
-    out = {}
-    for m in (data / "artifacts").glob("*/*/manifest.json"):
-        d = json.loads(m.read_text())
-        out[(d["stage"], d["key"])] = d | {"folder": m.parent}
-    return out
-
-
-def _assert_same_but_timing(a: dict, b: dict) -> None:
-    """Two manifests of one key: the same files, figures, blobs and metrics; a table whose
-    checksum differs differs only in wall-clock columns (or series rows)."""
-    import pandas as pd
-
-    assert a["figures"] == b["figures"] and a["blobs"] == b["blobs"]
-    assert {k: v for k, v in a["metrics"].items() if not _timing(k)} == {
-        k: v for k, v in b["metrics"].items() if not _timing(k)
-    }
-    assert set(a["files"]) == set(b["files"])
-    for name in a["files"]:
-        if a["files"][name] == b["files"][name]:
-            continue
-        assert name.endswith(".parquet"), name
-        ta, tb = (pd.read_parquet(m["folder"] / name) for m in (a, b))
-        if "metric" in ta.columns:  # a long series: its timing rows may differ
-            ta, tb = (t[~t["metric"].map(_timing)].reset_index(drop=True) for t in (ta, tb))
-        keep = [c for c in ta.columns if not _timing(c)]
-        assert keep != list(ta.columns) or "metric" in ta.columns, name
-        pd.testing.assert_frame_equal(ta[keep], tb[keep], check_exact=True, obj=name)
-
-
 def _intervals(log: str) -> dict[str, tuple[float, float]]:
     """``stage: (start, end)`` of the stages a run computed in its stage processes (a log
     line may follow a progress bar's text on the same terminal line)."""
@@ -312,10 +272,13 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
     ]
     assert overlap, spans
 
-    one, two = _manifests(tmp_path / "1"), _manifests(tmp_path / "2")
-    assert set(one) == set(two) and len(one) == len(PIPELINE)
-    for k in one:
-        _assert_same_but_timing(one[k], two[k])
+    from tasks.store import ArtifactStore
+    from tasks.store_diff import diff_stores
+
+    one, two = (ArtifactStore(tmp_path / w / "artifacts") for w in ("1", "2"))
+    res = diff_stores(one, two, PIPELINE)
+    assert not res.only_a and not res.only_b and len(res.compared) == len(PIPELINE)
+    assert res.same, [(d.stage, d.differences) for d in res.compared]
 
     warm_env = env | {"ILCIRL_DATA_DIR": str(tmp_path / "2")}
     warm = subprocess.run(cmd, env=warm_env, capture_output=True, text=True, timeout=300)

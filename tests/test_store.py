@@ -22,6 +22,7 @@ from tasks.store import (
     jsonable,
     parquet_provenance,
 )
+from tasks.store_diff import StoreDiff, diff_stores
 from tests.conftest import QUICK
 
 CONFIG = {"rto": {"tol": 1e-8}, "seed": 0}
@@ -367,3 +368,63 @@ def test_an_unwritable_root_is_found_before_any_work(tmp_path: Path) -> None:
     blocker.write_text("not a folder")
     with pytest.raises(StoreWriteError, match=rf"{blocker}/artifacts is not writable"):
         ArtifactStore(blocker / "artifacts").check_writable()
+
+
+# ------------------------------------------------------------- comparing two stores
+def _timed_output(wall: float, x_last: float = 16.0) -> StageOutput:
+    """:func:`_output` with wall-clock fields (a column, a metric, series rows) set to ``wall``."""
+    out = _output()
+    x = np.arange(5) ** 2.0
+    x[-1] = x_last
+    out.tables["traj"] = pd.DataFrame({"t": np.arange(5) * 0.1, "x": x, "wall_s": wall})
+    out.metrics["train_wall_s"] = wall
+    timing = pd.DataFrame(
+        {"step": np.arange(5, dtype="int64"), "metric": "ppo/wall_s", "value": wall}
+    )
+    out.series = pd.concat([out.series, timing], ignore_index=True)
+    return out
+
+
+def _diff(tmp_path: Path, a: StageOutput, b: StageOutput) -> StoreDiff:
+    sa, sb = ArtifactStore(tmp_path / "a"), ArtifactStore(tmp_path / "b")
+    _write(sa, "c" * 64, a)
+    _write(sb, "c" * 64, b)
+    return diff_stores(sa, sb, ["demo"])
+
+
+def test_diff_tells_identical_from_timing_only_from_different(tmp_path: Path) -> None:
+    same = _diff(tmp_path / "1", _timed_output(1.0), _timed_output(1.0))
+    assert [d.verdict for d in same.compared] == ["identical"] and same.same
+    timing = _diff(tmp_path / "2", _timed_output(1.0), _timed_output(2.5))
+    assert [d.verdict for d in timing.compared] == ["timing only"] and timing.same
+    assert timing.compared[0].differences == []
+    other = _diff(tmp_path / "3", _timed_output(1.0), _timed_output(2.5, x_last=16.5))
+    (d,) = other.compared
+    assert d.verdict == "different" and not other.same
+    assert d.differences == ["traj.parquet: x (1 rows, max |Δ| 0.5)"]
+
+
+def test_diff_names_blobs_metrics_and_files_that_differ(tmp_path: Path) -> None:
+    b = _timed_output(1.0)
+    b.blobs["agent.zip"] = b"other"
+    b.metrics["final"] = 1.0
+    b.tables["extra"] = pd.DataFrame({"y": [1.0]})
+    (d,) = _diff(tmp_path, _timed_output(1.0), b).compared
+    assert d.differences == [
+        "metric final: 0.0 against 1.0",
+        "extra.parquet: in one store only",
+        "blobs/agent.zip: other bytes",
+    ]
+
+
+def test_diff_lists_keys_of_one_store_and_does_not_compare_damaged_ones(tmp_path: Path) -> None:
+    sa, sb = ArtifactStore(tmp_path / "a"), ArtifactStore(tmp_path / "b")
+    for key in ("d" * 64, "e" * 64):
+        _write(sa, key)
+    _write(sb, "d" * 64)
+    _write(sb, "f" * 64)
+    (sb.path("demo", "d" * 64) / "traj.parquet").write_bytes(b"damaged")
+    res = diff_stores(sa, sb, ["demo", "absent"])
+    assert res.compared == [] and not res.same
+    assert res.only_a == [("demo", "e" * 64)] and res.only_b == [("demo", "f" * 64)]
+    assert len(res.unreadable) == 1 and res.unreadable[0].startswith("demo dddddddddddd: b: ")
