@@ -20,6 +20,7 @@ Run on a quiet machine: ``.venv/bin/python benchmarks/bench_informer.py``
 
 from __future__ import annotations
 
+import argparse
 import os
 import time
 from pathlib import Path
@@ -204,4 +205,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help
     main()

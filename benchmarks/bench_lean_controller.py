@@ -10,6 +10,7 @@ does not depend on the weights. Run: ``.venv/bin/python benchmarks/bench_lean_co
 
 from __future__ import annotations
 
+import argparse
 import os
 import time
 from pathlib import Path
@@ -103,6 +104,7 @@ def main(batches: int = 10) -> None:  # a benchmark script: its steps in order
 
 
 if __name__ == "__main__":
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help
     print(f"machine load (1, 5, 15 min) before: {os.getloadavg()} on {os.cpu_count()} cores")
     main()
     print(f"machine load (1, 5, 15 min) after: {os.getloadavg()}")

@@ -5,6 +5,7 @@ Run: ``.venv/bin/python benchmarks/bench_simulator.py``
 
 from __future__ import annotations
 
+import argparse
 import os
 import time
 from pathlib import Path
@@ -56,6 +57,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help
     print(f"machine load (1, 5, 15 min) before: {os.getloadavg()} on {os.cpu_count()} cores")
     main()
     print(f"machine load (1, 5, 15 min) after: {os.getloadavg()}")
