@@ -297,7 +297,7 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
         assert hot[s].data.tags["cache_hit"] == "true"
         assert hot[s].data.tags["ilcirl.computed_by_run"] == cold[s].info.run_id
         assert cold[s].info.run_id in hot[s].data.tags["mlflow.note.content"]
-        manifest = two[(s, hot[s].data.tags["artifact_key"])]
+        manifest = two.lookup(s, hot[s].data.tags["artifact_key"]).manifest
         scalars = {k for k, v in manifest["metrics"].items() if v is not None}
         assert scalars <= set(hot[s].data.metrics)  # the scalars are there to compare runs
     # the per-batch series stays with the computing run (logged once, not per warm run)
