@@ -53,7 +53,7 @@ class KeyDiff:
         ``identical`` (every file byte for byte), ``timing only`` (only wall-clock
         measurements differ) or ``different``.
     differences
-        What differs, one line per file or field (empty unless ``different``).
+        What differs, one line per file, metric or summary field (empty unless ``different``).
     """
 
     stage: str
@@ -103,15 +103,15 @@ def compare_artifacts(a: Store, ma: Manifest, b: Store, mb: Manifest) -> KeyDiff
     """Compare one key's verified manifests ``ma`` (in ``a``) and ``mb`` (in ``b``).
 
     Files with equal checksums are equal. A table whose checksum differs is read and compared
-    without its timing; a blob or figure whose checksum differs is a difference. Metrics are
-    compared without their timing, exactly.
+    without its timing; a blob or figure whose checksum differs is a difference. Metrics and
+    the summary are compared without their timing, exactly.
     """
     found: list[str] = []
-    metrics_a, metrics_b = ma.get("metrics", {}), mb.get("metrics", {})
-    for k in sorted(set(metrics_a) | set(metrics_b)):
-        va, vb = metrics_a.get(k), metrics_b.get(k)
-        if not is_timing(k) and not _same_value(va, vb):
-            found.append(f"metric {k}: {va} against {vb}")
+    for field_name, label in (("metrics", "metric"), ("summary", "summary")):
+        fa, fb = ma.get(field_name, {}), mb.get(field_name, {})
+        for k in sorted(set(fa) | set(fb)):
+            if not is_timing(k) and not _same_value(fa.get(k), fb.get(k)):
+                found.append(f"{label} {k}: {fa.get(k)} against {fb.get(k)}")
     files_a, files_b = ma["files"], mb["files"]
     found += [f"{rel}: in one store only" for rel in sorted(set(files_a) ^ set(files_b))]
     changed = [
@@ -128,7 +128,7 @@ def compare_artifacts(a: Store, ma: Manifest, b: Store, mb: Manifest) -> KeyDiff
             found.append(problem)
     if found:
         return KeyDiff(ma["stage"], ma["key"], "different", found)
-    if changed or metrics_a != metrics_b:
+    if changed or any(ma.get(f) != mb.get(f) for f in ("metrics", "summary")):
         return KeyDiff(ma["stage"], ma["key"], "timing only")
     return KeyDiff(ma["stage"], ma["key"], "identical")
 

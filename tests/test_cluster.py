@@ -266,11 +266,6 @@ def _local_files(folder: Path) -> list[Path]:
     return [p for p in folder.rglob("*") if p.name == "manifest.json" or p.suffix == ".parquet"]
 
 
-def _untimed(values: dict) -> dict:
-    """``values`` without wall times (``solve_time_s``, ``ilcirl_wall_s_seed0``, ...)."""
-    return {k: v for k, v in values.items() if not re.search(r"wall|time|seconds|_s$|_s_", k)}
-
-
 def _prefect_runs(api: str) -> tuple[list[dict], list[dict]]:
     def post(path: str, body: dict) -> list[dict]:
         req = urllib.request.Request(
@@ -328,16 +323,16 @@ def test_a_sweep_on_remote_workers_keeps_every_artifact_in_the_object_store(clus
             pd.read_parquet(output / table), pd.read_parquet(output_local / table), check_exact=True
         )
     from tasks.store import ArtifactStore
+    from tasks.store_diff import diff_stores
 
     local_store = ArtifactStore(local / "data" / "artifacts")
     for stage, keys in expected.items():
         assert set(local_store.keys(stage)) == keys
-        for key in keys:
-            a = store.lookup(stage, key).manifest
-            b = local_store.lookup(stage, key).manifest
-            assert a is not None and b is not None
-            assert _untimed(a["metrics"]) == _untimed(b["metrics"]), stage
-            assert _untimed(a["summary"]) == _untimed(b["summary"]), stage
+    # every artifact the same, but for wall-clock times: tables, agents, figures, metrics
+    res = diff_stores(store, local_store, list(expected))
+    compared = {(d.stage, d.key) for d in res.compared}
+    assert compared == {(s, k) for s, keys in expected.items() for k in keys}
+    assert res.same, [(d.stage, d.key[:12], d.differences) for d in res.compared]
 
     # MLflow (the server's own store): the sweep run and its 8 children, all finished
     from mlflow.tracking import MlflowClient

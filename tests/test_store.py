@@ -408,10 +408,12 @@ def test_diff_names_blobs_metrics_and_files_that_differ(tmp_path: Path) -> None:
     b = _timed_output(1.0)
     b.blobs["agent.zip"] = b"other"
     b.metrics["final"] = 1.0
+    b.summary["status"] = "other"
     b.tables["extra"] = pd.DataFrame({"y": [1.0]})
     (d,) = _diff(tmp_path, _timed_output(1.0), b).compared
     assert d.differences == [
         "metric final: 0.0 against 1.0",
+        "summary status: ok against other",
         "extra.parquet: in one store only",
         "blobs/agent.zip: other bytes",
     ]
