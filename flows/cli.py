@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from flows.cli_parser import DEFAULT_CRON, UsageError, build_parser
-from flows.registry import EXPLORATION, PIPELINE
+from flows.registry import EXPLORATION, PIPELINE, STAGES
 from tasks.settings import LOG_FORMAT
 
 log = logging.getLogger("ilcirl")
@@ -333,15 +333,15 @@ def _other_store(text: str) -> Any:
     """The store ``ilcirl diff`` compares with: a data folder's, a folder's or a URL's."""
     from tasks.store_url import open_store
 
+    if "://" in text:
+        return open_store(text)
     folder = Path(text).expanduser()
-    if "://" not in text and not folder.is_dir():
+    if not folder.is_dir():
         raise UsageError(
             f"diff {text!r}: no such folder; give a data folder, an artifact "
             "folder or an s3:// store URL"
         )
-    if (folder / "artifacts").is_dir():
-        folder = folder / "artifacts"
-    return open_store(folder if "://" not in text else text)
+    return open_store(folder / "artifacts" if (folder / "artifacts").is_dir() else folder)
 
 
 def cmd_diff(args: argparse.Namespace) -> int:
@@ -351,7 +351,7 @@ def cmd_diff(args: argparse.Namespace) -> int:
 
     other = _other_store(args.other)
     store = default_store()
-    stages = args.stages or list(dict.fromkeys([*PIPELINE, *EXPLORATION]))
+    stages = args.stages or list(STAGES)
     res = diff_stores(store, other, stages)
     print(f"this store {store.root}, other {getattr(other, 'root', args.other)}")
     for d in res.compared:

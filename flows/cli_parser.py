@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from flows.registry import EXPLORATION, PIPELINE
+from flows.registry import EXPLORATION, PIPELINE, STAGES
 
 DEFAULT_CONFIG = "configs/quick.yaml"
 DEFAULT_CRON = "0 2 * * *"
@@ -140,7 +140,7 @@ def _add_diff_command(sub: Any) -> None:
         "--stage",
         dest="stages",
         action="append",
-        choices=list(dict.fromkeys([*PIPELINE, *EXPLORATION])),
+        choices=STAGES,
         help="compare only this stage (repeatable; default: every stage)",
     )
 

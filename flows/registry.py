@@ -34,6 +34,8 @@ PIPELINE: tuple[str, ...] = (
 )
 #: the exploration study (``ilcirl explore``): stage 5 per post-pretraining log-std
 EXPLORATION: tuple[str, ...] = ("rto", "ltv", "pretrain", "exploration")
+#: every stage of either, each once
+STAGES: tuple[str, ...] = tuple(dict.fromkeys([*PIPELINE, *EXPLORATION]))
 
 Action = Literal["run", "refresh", "skip"]
 

@@ -66,10 +66,9 @@ class StageEntry:
 
 @cache
 def _specs() -> dict[str, StageSpec]:
-    from flows.registry import EXPLORATION
+    from flows.registry import STAGES
 
-    names = dict.fromkeys([*PIPELINE, *EXPLORATION])
-    return {st.spec.name: st.spec for st in load_stages(list(names))}
+    return {st.spec.name: st.spec for st in load_stages(list(STAGES))}
 
 
 def stages_from_config(

@@ -249,16 +249,17 @@ class ObjectStore:
         self._remember(info["sha256"], data)
         return data
 
-    def _read_parquet(self, manifest: Manifest, rel: str) -> pd.DataFrame:
+    def read_table(self, manifest: Manifest, rel: str) -> pd.DataFrame:
+        """One Parquet file of the artifact (``rel``), checked as :meth:`read_file` checks it."""
         return pq.read_table(io.BytesIO(self.read_file(manifest, rel))).to_pandas()
 
     def load_tables(self, manifest: Manifest) -> dict[str, pd.DataFrame]:
         """The stage's tables, each checked against ``manifest`` before it is parsed."""
-        return {n: self._read_parquet(manifest, f"{n}.parquet") for n in manifest["tables"]}
+        return {n: self.read_table(manifest, f"{n}.parquet") for n in manifest["tables"]}
 
     def load_series(self, manifest: Manifest) -> pd.DataFrame:
         """The long ``(step, metric, value)`` series table of the artifact."""
-        return self._read_parquet(manifest, f"{SERIES}.parquet")
+        return self.read_table(manifest, f"{SERIES}.parquet")
 
     def load_blob(self, manifest: Manifest, name: str) -> bytes:
         """A binary output of the artifact, checked against ``manifest``."""

@@ -185,13 +185,11 @@ class ArtifactStore:
         CorruptArtifactError
             If the manifest or a file is missing or differs from what was committed.
         """
-        return {
-            name: self._read_parquet(manifest, f"{name}.parquet") for name in manifest["tables"]
-        }
+        return {name: self.read_table(manifest, f"{name}.parquet") for name in manifest["tables"]}
 
     def load_series(self, manifest: Manifest) -> pd.DataFrame:
         """The long ``(step, metric, value)`` series table of the artifact."""
-        return self._read_parquet(manifest, f"{SERIES}.parquet")
+        return self.read_table(manifest, f"{SERIES}.parquet")
 
     def load_blob(self, manifest: Manifest, name: str) -> bytes:
         """A binary output of the artifact, checked against ``manifest``."""
@@ -237,7 +235,8 @@ class ArtifactStore:
             )
         return data
 
-    def _read_parquet(self, manifest: Manifest, rel: str) -> pd.DataFrame:
+    def read_table(self, manifest: Manifest, rel: str) -> pd.DataFrame:
+        """One Parquet file of the artifact (``rel``), checked as :meth:`read_file` checks it."""
         data = self.read_file(manifest, rel)
         return pq.read_table(io.BytesIO(data)).to_pandas()
 

@@ -9,14 +9,12 @@ it for every key the two stores share (``ilcirl diff``).
 
 from __future__ import annotations
 
-import io
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
 import pandas as pd
-import pyarrow.parquet as pq
 
 from tasks.artifact import Manifest
 
@@ -33,7 +31,7 @@ class Store(Protocol):
 
     def lookup(self, stage: str, key: str) -> Any: ...
 
-    def read_file(self, manifest: Manifest, rel: str) -> bytes: ...
+    def read_table(self, manifest: Manifest, rel: str) -> pd.DataFrame: ...
 
 
 def is_timing(name: str) -> bool:
@@ -60,10 +58,6 @@ class KeyDiff:
     key: str
     verdict: Verdict
     differences: list[str] = field(default_factory=list)
-
-
-def _table(store: Store, manifest: Manifest, rel: str) -> pd.DataFrame:
-    return pq.read_table(io.BytesIO(store.read_file(manifest, rel))).to_pandas()
 
 
 def _without_timing(table: pd.DataFrame) -> pd.DataFrame:
@@ -123,7 +117,7 @@ def compare_artifacts(a: Store, ma: Manifest, b: Store, mb: Manifest) -> KeyDiff
         if not rel.endswith(".parquet"):
             found.append(f"{rel}: other bytes")
             continue
-        problem = _table_difference(rel, _table(a, ma, rel), _table(b, mb, rel))
+        problem = _table_difference(rel, a.read_table(ma, rel), b.read_table(mb, rel))
         if problem is not None:
             found.append(problem)
     if found:
