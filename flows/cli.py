@@ -278,6 +278,8 @@ def cmd_ui(args: argparse.Namespace) -> int:
     """``ilcirl ui``: ``mlflow ui`` on the embedded store, bound to 127.0.0.1."""
     if not 1 <= args.port <= 65535:
         raise UsageError(f"--port {args.port}: must be a TCP port, 1-65535")
+    if not 1 <= args.workers <= 64:
+        raise UsageError(f"--workers {args.workers}: must be a number of processes, 1-64")
     from tasks.tracking import Tracker, experiment_url
 
     tracker = Tracker()
@@ -288,7 +290,7 @@ def cmd_ui(args: argparse.Namespace) -> int:
     from flows.ui import serve_ui
 
     tracker.check()
-    return serve_ui(args.port, args.open)
+    return serve_ui(args.port, args.open, args.workers)
 
 
 def cmd_report(args: argparse.Namespace) -> int:

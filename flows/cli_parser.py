@@ -103,6 +103,12 @@ def _add_service_commands(sub: Any) -> None:
     )
     p.add_argument("--port", type=int, default=5000, help="port (default 5000)")
     p.add_argument("--open", action="store_true", help="also open the address in a browser")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="uvicorn workers of the server (default 1: one person browsing)",
+    )
 
     p = sub.add_parser(
         "report",

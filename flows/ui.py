@@ -6,10 +6,16 @@ SIGTERM, SIGINT (Ctrl-C) or SIGHUP, and dies with it if it is killed outright. T
 printed is the experiment's runs table in MLflow's machine-learning view
 (``#/experiments/<id>/runs?workflowType=machine_learning``): MLflow 3's start page is its
 GenAI view, which shows no runs.
+
+The server is sized for the person at the machine: one uvicorn worker (MLflow's default is
+four, each importing all of MLflow: on a 2-core machine they took most of the UI's start)
+and no job runner (MLflow's runner executes GenAI scorer jobs, which nothing here submits).
+``--workers`` asks for more workers where several people browse one store.
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -24,7 +30,11 @@ from tasks.settings import get_settings
 from tasks.tracking import Tracker, experiment_url
 
 
-def ui_command(port: int = 5000, host: str = "127.0.0.1") -> list[str]:
+#: the environment of ``mlflow ui``: no job runner (see the module docstring)
+UI_ENV = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+
+
+def ui_command(port: int = 5000, host: str = "127.0.0.1", workers: int = 1) -> list[str]:
     """The ``mlflow ui`` command line for the embedded store, bound to ``host``."""
     s = get_settings()
     return [
@@ -40,6 +50,8 @@ def ui_command(port: int = 5000, host: str = "127.0.0.1") -> list[str]:
         host,
         "--port",
         str(port),
+        "--workers",
+        str(workers),
     ]
 
 
@@ -62,7 +74,7 @@ def wait_healthy(
     return False
 
 
-def serve_ui(port: int = 5000, open_browser: bool = False) -> int:
+def serve_ui(port: int = 5000, open_browser: bool = False, workers: int = 1) -> int:
     """Run MLflow's UI until a signal stops it; return the exit code.
 
     Prints the address of the ``ilcirl`` experiment's runs table once the server answers.
@@ -71,7 +83,7 @@ def serve_ui(port: int = 5000, open_browser: bool = False) -> int:
     exp_id = tracker.experiment_id()  # created (as a machine-learning experiment) if absent
     base = f"http://127.0.0.1:{port}"
     url = experiment_url(base, exp_id)
-    server = Supervised(ui_command(port))
+    server = Supervised(ui_command(port, workers=workers), env={**os.environ, **UI_ENV})
     stopping: list[int] = []
 
     def stop(signum: int, frame: FrameType | None) -> None:

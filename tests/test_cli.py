@@ -13,7 +13,7 @@ import pytest
 
 from flows.cli import main
 from flows.registry import PIPELINE, load_stages, stage_keys
-from flows.ui import ui_command
+from flows.ui import UI_ENV, ui_command
 from ilcirl_core.config import load_config
 from ilcirl_core.stages import StageOutput
 from tasks.settings import get_settings
@@ -105,6 +105,19 @@ def test_ui_binds_to_localhost_on_the_embedded_store(data_dir: Path) -> None:
     assert cmd[cmd.index("--host") + 1] == "127.0.0.1"
     assert cmd[cmd.index("--port") + 1] == "5123"
     assert cmd[cmd.index("--backend-store-uri") + 1] == f"sqlite:///{data_dir}/mlflow.db"
+    assert cmd[cmd.index("--workers") + 1] == "1"  # one person browsing: one worker
+    assert ui_command(5123, workers=3)[cmd.index("--workers") + 1] == "3"
+    assert UI_ENV == {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+
+
+@pytest.mark.parametrize("flags", [["--workers", "0"], ["--port", "0"]])
+def test_ui_refuses_a_bad_port_or_worker_count(
+    flags: list[str], data_dir: Path, capsys: pytest.CaptureFixture
+) -> None:
+    assert main(["ui", *flags]) == 2
+    err = capsys.readouterr().err
+    assert f"{flags[0]} 0: must be" in err and "Traceback" not in err
+    assert not (data_dir / "mlflow.db").exists()  # refused before the store is touched
 
 
 def test_diff_exit_code_says_whether_the_shared_keys_agree(

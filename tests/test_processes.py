@@ -180,7 +180,7 @@ def test_ui_takes_the_mlflow_server_and_its_workers_along(
     started.append(proc)
     _lines_until(proc, r"runs of experiment 'ilcirl': http", 180)
     assert _listening(port)
-    assert len(_processes_of(data)) >= 4  # ilcirl, mlflow, uvicorn and its workers
+    assert len(_processes_of(data)) >= 4  # ilcirl, its supervisor, mlflow ui, its uvicorn
     proc.send_signal(how)
     code = proc.wait(timeout=30)
     assert code == (128 + signal.SIGTERM if how == signal.SIGTERM else -signal.SIGKILL)
