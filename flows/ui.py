@@ -29,7 +29,6 @@ from tasks._supervise import Supervised
 from tasks.settings import get_settings
 from tasks.tracking import Tracker, experiment_url
 
-
 #: the environment of ``mlflow ui``: no job runner (see the module docstring)
 UI_ENV = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
 
