@@ -127,6 +127,20 @@ def converged_means(
     return out
 
 
+#: metrics of the per-episode tables that the comparison windows summarize
+COMPARISON_METRICS: tuple[str, ...] = (
+    "mse_tracked",
+    "mse_state",
+    "product_final",
+    "econ_cost",
+    "violations",
+    "return",
+    "theta_mean",
+    "imitation_mean",
+    "fallbacks",
+)
+
+
 def window_stats(episodes: pd.DataFrame, by: Sequence[str], metrics: Sequence[str]) -> pd.DataFrame:
     """Per ``by`` group, metric and window: mean and spread over seeds.
 

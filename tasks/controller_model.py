@@ -19,7 +19,8 @@ learning: that needs the lab measurement, :meth:`ilcirl_core.deploy.LeanControll
 
 Loading needs the ``ilcirl`` package installed (the pickled controller is made of its
 classes); this module imports MLflow, so it is imported only when a model is logged or
-loaded.
+loaded. The controller's own module (torch, SB3) is imported only to build a controller:
+a run that finds its version registered does not pay for it.
 """
 
 from __future__ import annotations
@@ -35,12 +36,12 @@ import numpy as np
 import pandas as pd
 
 from ilcirl_core.config import ExperimentConfig
-from ilcirl_core.deploy import LeanController
 from tasks.store import Manifest
 
 if TYPE_CHECKING:
     from mlflow.models import ModelSignature
 
+    from ilcirl_core.deploy import LeanController
     from tasks.tracking import Tracker
 
 log = logging.getLogger("ilcirl.controller_model")
@@ -127,6 +128,7 @@ def build_controller(
         For ``ilc.mode = "b2b"`` (no within-batch filter to act on).
     """
     from ilcirl_core import stages
+    from ilcirl_core.deploy import LeanController  # torch and SB3: only to build one
     from ilcirl_core.rl.agent_io import load_agent
 
     plant = stages.model_plant(cfg)

@@ -152,6 +152,21 @@ def test_core_imports_neither_prefect_nor_mlflow():
     assert out.returncode == 0, out.stdout + out.stderr
 
 
+def test_comparing_and_finding_a_registered_controller_need_no_torch():
+    """The compare stage and the lean controller's registry check (a store hit of online)
+    import neither torch nor SB3: a run that computes only those does not pay for them."""
+    code = (
+        "import sys\n"
+        "from ilcirl_core.stages import run_compare\n"
+        "from tasks.controller_model import log_controller, registered_version\n"
+        "import tasks.compare, tasks.online\n"
+        "bad = [m for m in ('torch', 'stable_baselines3') if m in sys.modules]\n"
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
 # ------------------------------------------------------------------------------- plant
 
 

@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import pandas as pd
 
-from ilcirl_core.metrics import window_stats
+from ilcirl_core.metrics import COMPARISON_METRICS, window_stats
 from ilcirl_core.stages._common import StageOutput, Tables
-from ilcirl_core.stages.online import COMPARISON_METRICS
 from ilcirl_core.stages.reads import STAGE_READS
 
 #: top-level config fields the stage reads: none (its upstream keys say everything)

@@ -17,7 +17,7 @@ import pandas as pd
 
 from ilcirl_core.config import ExperimentConfig
 from ilcirl_core.ltv import LTVModel
-from ilcirl_core.metrics import long_series, window_stats
+from ilcirl_core.metrics import COMPARISON_METRICS, long_series, window_stats
 from ilcirl_core.parallel import run_in_order
 from ilcirl_core.plant import BatchPlant
 from ilcirl_core.rl import envs
@@ -35,18 +35,6 @@ from ilcirl_core.stages.reads import STAGE_READS
 
 #: top-level config fields the stages read (and whose values key their artifacts)
 READS: tuple[str, ...] = STAGE_READS["online"]
-#: metrics of the per-episode tables that the comparison windows summarize
-COMPARISON_METRICS: tuple[str, ...] = (
-    "mse_tracked",
-    "mse_state",
-    "product_final",
-    "econ_cost",
-    "violations",
-    "return",
-    "theta_mean",
-    "imitation_mean",
-    "fallbacks",
-)
 
 
 @single_thread
