@@ -11,9 +11,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+import flows.ui
 from flows.cli import main
 from flows.registry import PIPELINE, load_stages, stage_keys
-from flows.ui import UI_ENV, ui_command
+from flows.ui import ui_command
 from ilcirl_core.config import load_config
 from ilcirl_core.stages import StageOutput
 from tasks.settings import get_settings
@@ -107,7 +108,30 @@ def test_ui_binds_to_localhost_on_the_embedded_store(data_dir: Path) -> None:
     assert cmd[cmd.index("--backend-store-uri") + 1] == f"sqlite:///{data_dir}/mlflow.db"
     assert cmd[cmd.index("--workers") + 1] == "1"  # one person browsing: one worker
     assert ui_command(5123, workers=3)[cmd.index("--workers") + 1] == "3"
-    assert UI_ENV == {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+
+
+def test_ui_starts_its_server_with_the_workers_asked_for_and_no_job_runner(
+    data_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    started: list[tuple[list[str], dict[str, str]]] = []
+
+    class Exited:  # a server that has already ended: serve_ui returns at once
+        def __init__(self, args: list[str], env: dict[str, str]) -> None:
+            started.append((list(args), env))
+
+        def running(self) -> bool:
+            return False
+
+        def stop(self) -> int:
+            return 0
+
+    monkeypatch.setattr(flows.ui, "Supervised", Exited)
+    monkeypatch.setattr(flows.ui.signal, "signal", lambda *args: None)
+    assert flows.ui.serve_ui(5123, workers=2) == 0
+    ((args, env),) = started
+    assert args[args.index("--workers") + 1] == "2"
+    assert env["MLFLOW_SERVER_ENABLE_JOB_EXECUTION"] == "false"
+    assert env["ILCIRL_DATA_DIR"] == str(data_dir)  # the rest of the environment is kept
 
 
 @pytest.mark.parametrize("flags", [["--workers", "0"], ["--port", "0"]])

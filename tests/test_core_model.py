@@ -148,6 +148,10 @@ def test_core_imports_neither_prefect_nor_mlflow():
         "bad = [m for m in sys.modules if m.split('.')[0] in ('prefect', 'mlflow')]\n"
         "print(len(names), bad); sys.exit(1 if bad or len(names) < 20 else 0)"
     )
+    _exits_cleanly_in_a_fresh_process(code)
+
+
+def _exits_cleanly_in_a_fresh_process(code: str) -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
 
@@ -163,8 +167,7 @@ def test_comparing_and_finding_a_registered_controller_need_no_torch():
         "bad = [m for m in ('torch', 'stable_baselines3') if m in sys.modules]\n"
         "print(bad); sys.exit(1 if bad else 0)"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert out.returncode == 0, out.stdout + out.stderr
+    _exits_cleanly_in_a_fresh_process(code)
 
 
 # ------------------------------------------------------------------------------- plant
