@@ -488,8 +488,27 @@ def concurrency(data: Path, rows: list[Row]) -> None:
         row.notes.append(f"reader rc={reader.returncode}: {text[-600:]}")
 
 
+def both_runs_tracked(data: Path, stages: tuple[str, ...]) -> bool:
+    """Two pipeline runs in MLflow, both finished, each with one child run per stage."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{data}/mlflow.db")
+    exp = client.get_experiment_by_name("ilcirl")
+    parents = client.search_runs([exp.experiment_id], "tags.kind = 'pipeline'")
+    if [p.info.status for p in parents] != ["FINISHED", "FINISHED"]:
+        return False
+    for parent in parents:
+        children = client.search_runs(
+            [exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'"
+        )
+        if sorted(c.info.run_name for c in children) != sorted(stages):
+            return False
+    return True
+
+
 def concurrent_cold_runs(data: Path, rows: list[Row]) -> None:
-    """Two runs started together on a fresh data folder: one computes, one waits."""
+    """Two runs started together on a fresh data folder: one computes each stage, the other
+    waits for it; both are tracked, each with its stages."""
     row2 = Row("2 concurrent cold runs on one fresh data folder", tried=1)
     rows.append(row2)
     fresh = data.parent / "concurrent-fresh"
@@ -504,15 +523,21 @@ def concurrent_cold_runs(data: Path, rows: list[Row]) -> None:
         for _ in range(2)
     ]
     outs = [p.communicate(timeout=TIMEOUT)[0] for p in procs]
-    computed = sum(
-        1
-        for o in outs
-        for ln in o.splitlines()
-        if "ltv [" in ln and "not in store, computing" in ln
-    )
-    row2.detected = int(computed == 1)  # the second process waited for the first one's lock
+    stages = ("rto", "ltv")
+    computed = [
+        sum(
+            1
+            for o in outs
+            for ln in o.splitlines()
+            if f"{s} [" in ln and "not in store, computing" in ln
+        )
+        for s in stages
+    ]
+    row2.detected = int(computed == [1, 1])  # the second process waited for the first's lock
     st = store(fresh)
-    if all(p.returncode == 0 for p in procs) and st.lookup("ltv", KEYS["ltv"]).status == "hit":
+    stored = all(st.lookup(s, KEYS[s]).status == "hit" and len(st.keys(s)) == 1 for s in stages)
+    ok = all(p.returncode == 0 for p in procs) and stored
+    if ok and both_runs_tracked(fresh, stages):
         row2.recovered = 1
     else:
         row2.notes.append(f"rc={[p.returncode for p in procs]}: {outs[0][-300:]}")

@@ -3,7 +3,9 @@
 Creates a tracking store with one pipeline run and its stage runs (nested), starts
 ``ilcirl ui`` on a free port, loads the address it prints in headless Chromium, saves a
 screenshot and checks that the page is MLflow's runs table: the parent run's name is on
-it, and it counts as many runs as MLflow's REST API lists. Then stops the UI.
+it, and it counts as many runs as MLflow's REST API lists. Then stops the UI. (The test
+suite makes the same checks of the runs table on a real pipeline run's store, in
+``benchmarks/ui_check_run.py``, which uses this script's helpers.)
 
 Run::
 

@@ -6,6 +6,9 @@ Chromium through the DevTools protocol, so it can click what MLflow folds away. 
 gets a screenshot and its DOM dumped, and is checked against MLflow's REST API of the same
 server:
 
+* the address ``ilcirl ui`` prints: MLflow's machine-learning runs table of the
+  experiment, showing the pipeline run and counting as many runs as ``runs/search`` lists
+  (what ``benchmarks/ui_check.py`` checks on a store made without a pipeline run);
 * a stage run's page (``#/experiments/<id>/runs/<run id>``, the ``online`` stage): the
   ``Datasets`` row shows the first dataset and ``+N`` for the rest; after clicking
   ``+N``, every dataset name (``<stage>/<table>``) that ``runs/get`` lists is on the page;
@@ -30,6 +33,7 @@ import argparse
 import base64
 import contextlib
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -192,6 +196,25 @@ def _shot_ok(shot: Path) -> bool:
     return shot.is_file() and shot.stat().st_size > 10_000
 
 
+def check_runs_table(b: Browser, url: str, n_runs: int, out: Path) -> dict[str, bool]:
+    """The printed address opens the runs table: the pipeline run on it, ``n_runs`` counted."""
+    name = f"pipeline-{CONFIG}"
+    b.goto(url)
+    shown = b.wait_for([name, "matching runs"])
+    dom, shot = b.capture(out, "ilcirl-ui")
+    table = r"#/experiments/\d+/runs\?workflowType=machine_learning$"
+    return {
+        "the address is the machine-learning runs table": re.search(table, url) is not None,
+        f"the runs table shows the run {name!r}": shown and name in dom,
+        f"the page counts {n_runs} matching runs": re.search(
+            rf"\b{n_runs}(</strong>)?\s+matching runs", dom
+        )
+        is not None,
+        "the page is not the GenAI start page": "Send your first trace" not in dom,
+        "a screenshot of the runs table": _shot_ok(shot),
+    }
+
+
 def check_datasets(
     b: Browser, base: str, ui: str, exp: str, run: dict[str, Any], out: Path
 ) -> dict[str, bool]:
@@ -325,6 +348,7 @@ def main() -> int:
             },
             failures,
         )
+        report(check_runs_table(b, url, len(runs), out), failures)
         if DATASET_STAGE in by_stage:
             report(check_datasets(b, base, ui, exp, by_stage[DATASET_STAGE], out), failures)
         if "compare" in by_stage:

@@ -103,7 +103,7 @@ def quick_run(prefect_harness: None, tmp_path_factory: pytest.TempPathFactory) -
 
 
 #: test files that take minutes, longest first: handed to the two test processes before
-#: the others (``-n 2 --dist loadfile`` gives out files in collection order), so neither
+#: the others (``-n 2 --dist loadgroup`` gives out the groups in collection order), so neither
 #: process starts one of them while the other is about to finish
 HEAVY_FIRST = (
     "test_fault_injection.py",
@@ -116,8 +116,22 @@ HEAVY_FIRST = (
 )
 
 
+#: test files that share the session fixture :func:`quick_run`: one test process runs them
+#: all, so the pipeline run behind it is computed once, not once in each process
+SHARE_QUICK_RUN = ("test_prefect_artifacts.py", "test_mlflow_model.py")
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Collect the heavy files first (in the order of :data:`HEAVY_FIRST`), the rest after
-    them in their usual order; within a file the order is unchanged."""
+    them in their usual order; within a file the order is unchanged.
+
+    Each test is also put in an ``xdist_group`` (``--dist loadgroup`` hands a group to one
+    test process): its file, so that module fixtures start their servers once, and one
+    group for the files of :data:`SHARE_QUICK_RUN`.
+    """
     rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+    for item in items:
+        name = item.path.name
+        group = "quick_run" if name in SHARE_QUICK_RUN else name
+        item.add_marker(pytest.mark.xdist_group(group))

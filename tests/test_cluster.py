@@ -29,6 +29,7 @@ import pytest
 
 from flows.registry import load_stages, stage_keys
 from flows.sweep import branch_configs
+from tests.cli_runs import assert_exits_promptly, run_cli
 from tests.conftest import QUICK, REPO
 
 pytestmark = pytest.mark.slow
@@ -312,10 +313,15 @@ def test_a_sweep_on_remote_workers_keeps_every_artifact_in_the_object_store(clus
         for key, gens in store.generations(stage).items():
             assert len(gens) == 1, (stage, key, gens)
 
-    # the same sweep locally (local cluster, local store, no server) gives the same summary
+    # the same sweep locally (local cluster, local store, a temporary Prefect server) gives
+    # the same summary, and the command ends promptly after it
     local = c.base / "local"
     env = _clean_env(local, ILCIRL_DATA_DIR=str(local / "data"))
-    out_local = _run(_sweep_cmd("--workers", "2"), env, local / "cwd", c.base / "sweep-local.log")
+    (local / "cwd").mkdir(parents=True)
+    ran = run_cli(_sweep_cmd("--workers", "2")[1:], env, cwd=local / "cwd")
+    (c.base / "sweep-local.log").write_text(ran.output)
+    assert_exits_promptly(ran)
+    out_local = ran.output
     output_local = Path(re.search(r"sweep \w+: (\S+) \(", out_local).group(1))  # type: ignore[union-attr]
     assert output_local.name == output.name  # the same sweep key
     for table in ("summary.parquet", "per_seed.parquet"):

@@ -1,8 +1,10 @@
-"""The pipeline flow end to end: under the session Prefect harness, and as two processes."""
+"""The pipeline flow end to end: under the session Prefect harness, and as commands."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sqlite3
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -15,8 +17,11 @@ from flows.pipeline import pipeline
 from flows.registry import PIPELINE, PipelineError, load_stages, plan, upstream_map
 from ilcirl_core.config import load_config
 from tasks._stage import default_store
+from tasks.artifact import sha256_file
+from tasks.prefect_server import _is_empty_and_migrated
 from tasks.settings import Settings, get_settings
 from tasks.store import ArtifactStore
+from tests.cli_runs import assert_exits_promptly, run_cli
 from tests.conftest import QUICK, QUICK_SMALL
 
 ILCIRL = Path(sys.executable).with_name("ilcirl")
@@ -177,47 +182,6 @@ def test_scheduled_deployment_has_the_requested_cron(prefect_harness: None) -> N
         build_deployment(QUICK, cron="every tuesday")
 
 
-@pytest.mark.slow
-def test_two_processes_one_data_folder(tmp_path: Path) -> None:
-    """Both runs succeed, each stage is computed once, the store verifies (stages up to ltv:
-    the locking does not depend on which stages run, and this keeps the test short)."""
-    stages = ("rto", "ltv")
-    env = {
-        k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_", "MLFLOW_"))
-    }
-    env["ILCIRL_DATA_DIR"] = str(tmp_path / "data")
-    procs = [
-        subprocess.Popen(
-            [str(ILCIRL), "run", "--config", str(QUICK), "--until", stages[-1]],
-            cwd=tmp_path,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        for _ in range(2)
-    ]
-    outputs = [p.communicate(timeout=600)[0] for p in procs]
-    for p, out in zip(procs, outputs, strict=True):
-        assert p.returncode == 0, out[-3000:]
-    logs = "\n".join(outputs).splitlines()
-    store = ArtifactStore(tmp_path / "data" / "artifacts")
-    for stage in stages:
-        computed = [ln for ln in logs if f" {stage} [" in ln and "not in store, computing" in ln]
-        assert len(computed) == 1, computed  # one computation per stage across both runs
-        keys = store.keys(stage)
-        assert len(keys) == 1
-        assert store.lookup(stage, keys[0]).status == "hit"  # checksums verify
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient(f"sqlite:///{tmp_path}/data/mlflow.db")
-    exp_id = client.get_experiment_by_name("ilcirl").experiment_id
-    parents = client.search_runs([exp_id], "tags.kind = 'pipeline'")
-    assert [p.info.status for p in parents] == ["FINISHED", "FINISHED"]
-    for p in parents:
-        assert set(_children(client, exp_id, p.info.run_id)) == set(stages)
-
-
 # ------------------------------------------------------------- stages side by side
 def _intervals(log: str) -> dict[str, tuple[float, float]]:
     """``stage: (start, end)`` of the stages a run computed in its stage processes (a log
@@ -242,23 +206,43 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
 ) -> None:
     """The pipeline with two stage processes leaves the artifacts of the sequential run
     (same keys; same files but for wall-clock times), its independent stages did overlap,
-    and a run that finds everything in the store records itself without Prefect."""
+    and a run that finds everything in the store records itself without Prefect. Both
+    computing runs end promptly after their summary, which names their run report."""
     env = {
         k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_", "MLFLOW_"))
     }
-    cmd = [str(ILCIRL), "run", "--config", str(QUICK)]
-    cmd += [arg for o in QUICK_SMALL for arg in ("--set", o)]
+    args = ["run", "--config", str(QUICK)]
+    args += [arg for o in QUICK_SMALL for arg in ("--set", o)]
+    cmd = [str(ILCIRL), *args]
     logs = {}
     env["ILCIRL_CACHE_DIR"] = str(tmp_path / "cache")  # the first run keeps the template
     for workers in ("1", "2"):
         run_env = env | {"ILCIRL_DATA_DIR": str(tmp_path / workers), "ILCIRL_WORKERS": workers}
-        res = subprocess.run(cmd, env=run_env, capture_output=True, text=True, timeout=900)
-        logs[workers] = res.stdout + res.stderr
-        assert res.returncode == 0, logs[workers][-3000:]
+        res = run_cli(args, run_env)
+        logs[workers] = res.output
+        assert_exits_promptly(res)
+        (page,) = [
+            ln[len("run report ") :]
+            for ln in res.output.splitlines()
+            if ln.startswith("run report ")
+        ]
+        assert Path(page.strip()).is_file()
     assert "side by side" not in logs["1"]
     # the second fresh data folder's Prefect database: a copy of the one the first migrated
+    # and kept as this machine's template (intact, its SHA-256 beside it), with the same
+    # block types for its server to serve
     assert "Prefect database: a copy of the migrated empty one" not in logs["1"]
     assert "Prefect database: a copy of the migrated empty one" in logs["2"]
+    (template,) = (tmp_path / "cache").glob("prefect-*-empty.db")
+    assert _is_empty_and_migrated(template), template
+    assert template.with_name(template.name + ".sha256").read_text().strip() == sha256_file(
+        template
+    )
+    blocks = []
+    for w in ("1", "2"):
+        with contextlib.closing(sqlite3.connect(tmp_path / w / "prefect" / "prefect.db")) as db:
+            blocks.append(sorted(r[0] for r in db.execute("SELECT slug FROM block_type")))
+    assert blocks[0] == blocks[1] and blocks[0], blocks
     # the stages beside another, in the pipeline's order
     side = "computing ['ilc_study', 'pretrain', 'online', 'baseline', 'compare'] side by side"
     assert f"{side} in 2 processes" in logs["2"]
@@ -272,7 +256,6 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
     ]
     assert overlap, spans
 
-    from tasks.store import ArtifactStore
     from tasks.store_diff import diff_stores
 
     one, two = (ArtifactStore(tmp_path / w / "artifacts") for w in ("1", "2"))

@@ -1,15 +1,14 @@
 """A fresh data folder's Prefect database: copied from this machine's migrated empty one.
 
-The unit tests use a stand-in database with the three tables the checks read; the slow
-test starts Prefect's real temporary server on two fresh data folders.
+The unit tests use a stand-in database with the three tables the checks read; Prefect's
+real temporary server on two fresh data folders, the first migrating and keeping the
+template, the second starting on its copy, is checked by the side-by-side pipeline test
+of ``tests/test_flow.py``, which starts exactly those two.
 """
 
 from __future__ import annotations
 
-import os
 import sqlite3
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -21,7 +20,6 @@ from tasks.prefect_server import (
     seed_database,
     sqlite_database,
 )
-from tests.conftest import REPO
 
 
 def _stand_in(path: Path, *, runs: int = 0, wal: bool = False) -> Path:
@@ -131,46 +129,6 @@ def test_the_template_is_one_consistent_file_of_the_migrated_database(tmp_path: 
     keep_template(used, tmp_path / "cache2" / "empty.db")
     assert not (tmp_path / "cache2" / "empty.db").exists()
     assert list((tmp_path / "cache2").iterdir()) == []
-
-
-_START = """
-import logging, sys, time
-logging.basicConfig(level=logging.INFO, stream=sys.stdout, format="%(message)s")
-from tasks.prefect_server import prefect_api
-with prefect_api() as url:
-    from prefect import get_client
-    with get_client(sync_client=True) as client:
-        print("block types:", len(client.read_block_types()))
-"""
-
-
-@pytest.mark.slow
-def test_the_second_fresh_data_folder_starts_on_the_first_ones_migration(tmp_path: Path) -> None:
-    """The first fresh start migrates and keeps the template; the second copies it, and
-    its server serves the same block types."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_"))}
-    env["ILCIRL_CACHE_DIR"] = str(tmp_path / "cache")
-    outs = []
-    for name in ("first", "second"):
-        run_env = {**env, "ILCIRL_DATA_DIR": str(tmp_path / name)}
-        res = subprocess.run(
-            [sys.executable, "-c", _START],
-            env=run_env,
-            cwd=REPO,
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-        assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
-        outs.append(res.stdout)
-    template = next((tmp_path / "cache").glob("*.db"))
-    assert _is_empty_and_migrated(template), template
-    kept = template.with_name(template.name + ".sha256").read_text().strip()
-    assert kept == sha256_file(template)
-    assert "a copy of the migrated empty one" not in outs[0]
-    assert "a copy of the migrated empty one" in outs[1]
-    blocks = [ln for out in outs for ln in out.splitlines() if ln.startswith("block types:")]
-    assert len(blocks) == 2 and blocks[0] == blocks[1] and blocks[0] != "block types: 0"
 
 
 def test_the_cache_folder_needs_no_home_directory(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -266,56 +266,6 @@ def test_sweep_on_two_dask_workers(
     assert len(children) == 8
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "command",
-    [
-        ["sweep", "--seeds", "0", "1", "--scenarios", "paper", "stationary", "--workers", "2"],
-        ["run"],
-    ],
-    ids=["sweep", "run"],
-)
-def test_the_command_exits_promptly_after_its_summary(tmp_path: Path, command: list[str]):
-    """Logs still queued for the temporary Prefect server are delivered before it stops:
-    nothing is retried against a stopped server, no error is printed, the process ends."""
-    import os
-    import subprocess
-    import sys
-    import time
-
-    env = {
-        k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_", "MLFLOW_"))
-    }
-    env["ILCIRL_DATA_DIR"] = str(tmp_path / "data")
-    small = [f"--set={o}" for o in ("online.episodes=2", "ilc.batches=2", "pretrain.episodes=1")]
-    ilcirl = Path(sys.executable).with_name("ilcirl")
-    proc = subprocess.Popen(
-        [str(ilcirl), *command, "--config", str(QUICK), *small],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    lines, t_summary = [], None
-    assert proc.stdout is not None
-    for line in proc.stdout:
-        lines.append(line)
-        if line.startswith("wall time"):
-            t_summary = time.monotonic()
-    proc.wait(timeout=900)
-    t_end = time.monotonic()
-    out = "".join(lines)
-    assert proc.returncode == 0, out[-3000:]
-    assert t_summary is not None, out[-3000:]
-    assert t_end - t_summary < 10, f"exited {t_end - t_summary:.1f} s after its summary"
-    assert "Error logging to API" not in out
-    assert "Traceback" not in out
-    assert "never awaited" not in out  # the workers' drain of their logs was awaited
-    if command == ["run"]:  # the summary says where the run report is
-        (page,) = [ln[len("run report ") :] for ln in lines if ln.startswith("run report ")]
-        assert Path(page.strip()).is_file()
-
-
 def _eval_rows(episode: int, agent_mse: float, agent_cost: float) -> list[dict]:
     return [
         {"method": "ilcirl", "train_episode": episode, "mode": mode, "mse_tracked": mse,

@@ -1,10 +1,10 @@
-"""``ilcirl ui`` seen in a browser: the runs table, and what one real pipeline run shows.
+"""``ilcirl ui`` seen in a browser: what one real pipeline run shows.
 
-Runs ``benchmarks/ui_check.py``, which loads the printed address in headless Chromium
-(Debian: ``apt-get install -y chromium chromium-driver``) and checks the page against
-MLflow's REST API, and ``benchmarks/ui_check_run.py``, which runs the quick pipeline and
-checks a stage run's datasets, the compare run's comparison table and the registered
-model's pages the same way.
+Runs ``benchmarks/ui_check_run.py``, which runs the quick pipeline, starts ``ilcirl ui``
+on its data folder and drives headless Chromium (Debian: ``apt-get install -y chromium
+chromium-driver``): the printed address's runs table, a stage run's datasets, the compare
+run's comparison table and the registered model's pages, each checked against MLflow's
+REST API of the same server.
 """
 
 from __future__ import annotations
@@ -17,22 +17,9 @@ import pytest
 
 from tests.conftest import REPO
 
-
-@pytest.mark.slow
-def test_the_printed_address_shows_the_runs_table(tmp_path: Path) -> None:
-    res = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "ui_check.py"), "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    assert "FAIL" not in res.stdout
-    assert (tmp_path / "ilcirl-ui.png").stat().st_size > 10_000
-
-
 #: the screenshots of ``benchmarks/ui_check_run.py``
 RUN_SHOTS = (
+    "ilcirl-ui.png",
     "run-online-datasets.png",
     "run-compare-comparison-table.png",
     "model-page.png",
@@ -41,7 +28,7 @@ RUN_SHOTS = (
 
 
 @pytest.mark.slow
-def test_a_real_run_shows_its_datasets_tables_and_model(tmp_path: Path) -> None:
+def test_a_real_run_shows_its_runs_table_datasets_tables_and_model(tmp_path: Path) -> None:
     res = subprocess.run(
         [sys.executable, str(REPO / "benchmarks" / "ui_check_run.py"), "--out", str(tmp_path)],
         cwd=REPO,
@@ -51,6 +38,6 @@ def test_a_real_run_shows_its_datasets_tables_and_model(tmp_path: Path) -> None:
     )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "FAIL" not in res.stdout
-    assert res.stdout.count("  ok   ") >= 18, res.stdout
+    assert res.stdout.count("  ok   ") >= 23, res.stdout
     for name in RUN_SHOTS:
         assert (tmp_path / name).stat().st_size > 10_000, name
