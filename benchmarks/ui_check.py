@@ -144,6 +144,24 @@ def running_ui(data: Path) -> Iterator[tuple[str, str]]:
         ui.wait(timeout=60)
 
 
+#: the printed address: the machine-learning runs table of an experiment
+RUNS_TABLE = r"#/experiments/(\d+)/runs\?workflowType=machine_learning$"
+
+
+def runs_table_checks(url: str, dom: str, run_name: str, n_runs: int) -> dict[str, bool]:
+    """What the printed address ``url`` must show (its page's DOM ``dom``): the runs table,
+    with the run ``run_name`` on it and ``n_runs`` runs counted (as REST lists them)."""
+    return {
+        "the address is the machine-learning runs table": re.search(RUNS_TABLE, url) is not None,
+        f"the page shows the run {run_name!r}": run_name in dom,
+        f"the page counts {n_runs} matching runs": re.search(
+            rf"\b{n_runs}(</strong>)?\s+matching runs", dom
+        )
+        is not None,
+        "the page is not the GenAI start page": "Send your first trace" not in dom,
+    }
+
+
 def report(checks: dict[str, bool], failures: list[str]) -> None:
     """Print an ``ok``/``FAIL`` line per check; append the failed ones to ``failures``."""
     for what, ok in checks.items():
@@ -163,9 +181,7 @@ def main() -> int:
     run_name = make_store(data)
     failures: list[str] = []
     with running_ui(data) as (url, base):
-        exp_id = re.search(r"#/experiments/(\d+)/runs\?workflowType=machine_learning$", url)
-        if exp_id is None:
-            failures.append(f"the address is not the machine-learning runs table: {url}")
+        exp_id = re.search(RUNS_TABLE, url)
         n_runs = rest_run_count(base, exp_id[1] if exp_id else "0")
         shot = out / "ilcirl-ui.png"
         chromium(url, work / "profile-a", f"--screenshot={shot}")
@@ -173,12 +189,7 @@ def main() -> int:
         (out / "ilcirl-ui.html").write_text(dom)
         checks = {
             f"REST lists the parent and {len(STAGES)} stage runs": n_runs == 1 + len(STAGES),
-            f"the page shows the run {run_name!r}": run_name in dom,
-            f"the page counts {n_runs} matching runs": re.search(
-                rf"\b{n_runs}(</strong>)?\s+matching runs", dom
-            )
-            is not None,
-            "the page is not the GenAI start page": "Send your first trace" not in dom,
+            **runs_table_checks(url, dom, run_name, n_runs),
             "a screenshot was taken": shot.is_file() and shot.stat().st_size > 10_000,
         }
         report(checks, failures)

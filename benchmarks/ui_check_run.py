@@ -33,7 +33,6 @@ import argparse
 import base64
 import contextlib
 import json
-import re
 import shutil
 import subprocess
 import sys
@@ -47,7 +46,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from ui_check import CHROMIUM_FLAGS, REPO, report, running_ui, ui_env
+from ui_check import CHROMIUM_FLAGS, REPO, report, running_ui, runs_table_checks, ui_env
 
 CONFIG = "quick"
 SMALL = ("online.episodes=2", "ilc.batches=2", "pretrain.episodes=1", "pretrain.bc_batches=3")
@@ -202,15 +201,9 @@ def check_runs_table(b: Browser, url: str, n_runs: int, out: Path) -> dict[str, 
     b.goto(url)
     shown = b.wait_for([name, "matching runs"])
     dom, shot = b.capture(out, "ilcirl-ui")
-    table = r"#/experiments/\d+/runs\?workflowType=machine_learning$"
     return {
-        "the address is the machine-learning runs table": re.search(table, url) is not None,
-        f"the runs table shows the run {name!r}": shown and name in dom,
-        f"the page counts {n_runs} matching runs": re.search(
-            rf"\b{n_runs}(</strong>)?\s+matching runs", dom
-        )
-        is not None,
-        "the page is not the GenAI start page": "Send your first trace" not in dom,
+        f"the runs table loaded with {name!r} on it": shown,
+        **runs_table_checks(url, dom, name, n_runs),
         "a screenshot of the runs table": _shot_ok(shot),
     }
 

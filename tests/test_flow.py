@@ -5,8 +5,6 @@ from __future__ import annotations
 import contextlib
 import os
 import sqlite3
-import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -23,8 +21,6 @@ from tasks.settings import Settings, get_settings
 from tasks.store import ArtifactStore
 from tests.cli_runs import assert_exits_promptly, run_cli
 from tests.conftest import QUICK, QUICK_SMALL
-
-ILCIRL = Path(sys.executable).with_name("ilcirl")
 
 
 @pytest.fixture(scope="module")
@@ -213,7 +209,6 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
     }
     args = ["run", "--config", str(QUICK)]
     args += [arg for o in QUICK_SMALL for arg in ("--set", o)]
-    cmd = [str(ILCIRL), *args]
     logs = {}
     env["ILCIRL_CACHE_DIR"] = str(tmp_path / "cache")  # the first run keeps the template
     for workers in ("1", "2"):
@@ -264,8 +259,8 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
     assert res.same, [(d.stage, d.differences) for d in res.compared]
 
     warm_env = env | {"ILCIRL_DATA_DIR": str(tmp_path / "2")}
-    warm = subprocess.run(cmd, env=warm_env, capture_output=True, text=True, timeout=300)
-    out = warm.stdout + warm.stderr
+    warm = run_cli(args, warm_env, timeout_s=300)
+    out = warm.output
     assert warm.returncode == 0, out[-3000:]
     assert "no temporary Prefect server" in out and "temporary Prefect server on" not in out
     from mlflow.tracking import MlflowClient

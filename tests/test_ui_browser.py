@@ -38,6 +38,6 @@ def test_a_real_run_shows_its_runs_table_datasets_tables_and_model(tmp_path: Pat
     )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "FAIL" not in res.stdout
-    assert res.stdout.count("  ok   ") >= 23, res.stdout
+    assert res.stdout.count("  ok   ") >= 24, res.stdout
     for name in RUN_SHOTS:
         assert (tmp_path / name).stat().st_size > 10_000, name
