@@ -81,7 +81,7 @@ def stop_children(signum: int, grace_s: float, pids: Sequence[int] | None = None
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.kill(pid, signum)
     end = time.monotonic() + grace_s
-    while (left := [p for p in pids if _running(p)]) and time.monotonic() < end:
+    while (left := [p for p in pids if process_running(p)]) and time.monotonic() < end:
         time.sleep(0.05)
     for pid in left:
         with contextlib.suppress(ProcessLookupError, PermissionError):
@@ -89,7 +89,7 @@ def stop_children(signum: int, grace_s: float, pids: Sequence[int] | None = None
     return left
 
 
-def _running(pid: int) -> bool:
+def process_running(pid: int) -> bool:
     """Whether ``pid`` exists and is not a zombie."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()

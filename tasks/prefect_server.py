@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from tasks import _locks
-from tasks._supervise import Supervised, stop_children
+from tasks._supervise import Supervised, process_running, stop_children
 from tasks.settings import get_settings
 
 log = logging.getLogger("ilcirl.prefect")
@@ -188,6 +188,29 @@ def _template_intact(template: Path) -> bool:
         return False
 
 
+def remove_dead_partials(folder: Path, name: str, suffix: str) -> list[Path]:
+    """Delete the partial copies ``<name>.<pid>.<suffix>`` in ``folder`` whose process is gone.
+
+    The copies of :func:`seed_database` and :func:`keep_template` carry their writer's
+    process id; a copy is removed only when that process no longer runs (a ``kill -9``
+    mid-copy), so another process's copy in progress is never touched.
+
+    Returns
+    -------
+    list of Path
+        The files removed.
+    """
+    removed = []
+    for path in folder.glob(f"{name}.*.{suffix}"):
+        pid = path.name[len(name) + 1 : -len(suffix) - 1]
+        if not pid.isdigit() or process_running(int(pid)):
+            continue
+        with contextlib.suppress(OSError):
+            path.unlink()
+            removed.append(path)
+    return removed
+
+
 def seed_database(db: Path, template: Path) -> bool:
     """Start a database that does not exist yet as a copy of ``template`` (if it is intact).
 
@@ -203,6 +226,8 @@ def seed_database(db: Path, template: Path) -> bool:
     bool
         Whether ``db`` was created from the template.
     """
+    if db.parent.is_dir():  # the copies of runs killed while they copied
+        remove_dead_partials(db.parent, db.name, "seed")
     if db.exists() or not template.is_file():
         return False
     part = db.with_name(f"{db.name}.{os.getpid()}.seed")
@@ -237,6 +262,8 @@ def keep_template(db: Path, template: Path) -> None:
     part = template.with_name(f"{template.name}.{os.getpid()}.part")
     try:
         template.parent.mkdir(parents=True, exist_ok=True)
+        for suffix in ("part", "part.sha256"):
+            remove_dead_partials(template.parent, template.name, suffix)
         with (
             contextlib.closing(sqlite3.connect(db)) as src,
             contextlib.closing(sqlite3.connect(part)) as dst,

@@ -9,6 +9,8 @@ of ``tests/test_flow.py``, which starts exactly those two.
 from __future__ import annotations
 
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -17,6 +19,7 @@ from tasks.artifact import sha256_file
 from tasks.prefect_server import (
     _is_empty_and_migrated,
     keep_template,
+    remove_dead_partials,
     seed_database,
     sqlite_database,
 )
@@ -108,6 +111,48 @@ def test_only_the_default_database_in_prefects_home_is_seeded(tmp_path: Path) ->
     other = f"sqlite+aiosqlite:///{tmp_path / 'shared.db'}"
     with temporary_settings({PREFECT_API_DATABASE_CONNECTION_URL: other}):
         assert sqlite_database() is None
+
+
+def _dead_and_live_pids() -> tuple[int, subprocess.Popen]:
+    """The id of a process that has ended, and a process that runs (stop it after)."""
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    return ended.pid, subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+
+
+def test_copies_left_by_killed_processes_are_removed_and_others_kept(tmp_path: Path) -> None:
+    (tmp_path / "cache").mkdir()
+    template = _template(tmp_path / "cache" / "template.db")
+    home = tmp_path / "home"
+    home.mkdir()
+    dead, live = _dead_and_live_pids()
+    try:
+        # a run killed while it copied the template, and one copying now
+        (home / f"prefect.db.{dead}.seed").write_bytes(b"half a copy")
+        (home / f"prefect.db.{live.pid}.seed").write_bytes(b"being copied")
+        (home / "prefect.db.notes.seed").write_text("not a copy of ours")
+        assert seed_database(home / "prefect.db", template)
+        names = sorted(p.name for p in home.iterdir())
+        assert names == ["prefect.db", f"prefect.db.{live.pid}.seed", "prefect.db.notes.seed"]
+        # the template's partial snapshot and its digest, likewise
+        cache = template.parent
+        for pid in (dead, live.pid):
+            (cache / f"template.db.{pid}.part").write_bytes(b"x")
+            (cache / f"template.db.{pid}.part.sha256").write_text("0" * 64)
+        keep_template(_stand_in(tmp_path / "fresh.db"), template)
+        assert sorted(p.name for p in cache.iterdir()) == [
+            "template.db",
+            f"template.db.{live.pid}.part",
+            f"template.db.{live.pid}.part.sha256",
+            "template.db.sha256",
+        ]
+        assert remove_dead_partials(cache, "template.db", "part") == []
+    finally:
+        live.kill()
+        live.wait()
+    assert remove_dead_partials(cache, "template.db", "part") == [
+        cache / f"template.db.{live.pid}.part"
+    ]
 
 
 def test_a_template_under_a_folder_with_uri_characters_is_used(tmp_path: Path) -> None:
