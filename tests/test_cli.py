@@ -227,6 +227,11 @@ def _one_line(capsys: pytest.CaptureFixture) -> str:
     [
         ("disturbance.v=.inf", ["'disturbance.v'", "inf", "finite"]),
         ("plant.lambda1=.nan", ["'plant.lambda1'", "nan", "finite"]),
+        # text that a float field would read as inf or nan (YAML keeps it as text)
+        ("plant.V=inf", ["'plant.V' = 'inf'", "finite"]),
+        ("plant.V=nan", ["'plant.V' = 'nan'", "finite"]),
+        ("disturbance.offset=-Infinity", ["'disturbance.offset' = '-Infinity'", "finite"]),
+        ("online.alpha=1e400", ["'online.alpha' = '1e400'", "finite"]),
         ("ilc.batches=true", ["'ilc.batches'", "True", "int is expected"]),
         ("online.episodes=1.0e+12", ["'online.episodes'", "1000000000000", "less than or equal"]),
         ("online.episodes=[1,", ["online.episodes=[1,", "not valid YAML"]),
@@ -293,6 +298,16 @@ def test_bad_config_files_give_one_line(
     assert main(["run", "--config", str(path)]) == 2
     err = _one_line(capsys)
     assert str(path) in err and needle in err
+    assert not data_dir.exists()
+
+
+def test_inf_as_text_in_a_config_file_is_refused_as_not_finite(
+    data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    path = tmp_path / "cfg.yaml"
+    path.write_text("name: q\nplant:\n  V: inf\n")  # YAML reads `inf` (not `.inf`) as text
+    assert main(["run", "--config", str(path)]) == 2
+    assert "config field 'plant.V' = 'inf': must be a finite number" in _one_line(capsys)
     assert not data_dir.exists()
 
 

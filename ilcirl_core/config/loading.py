@@ -101,6 +101,18 @@ def _accepts_bool(annotation: Any) -> bool:
     return any(m is bool or m is Any for m in _members(annotation))
 
 
+def _non_finite_text(value: str, annotation: Any) -> bool:
+    """Whether ``value`` is text a float field would read as ``inf`` or ``nan`` (``"inf"``,
+    ``"Infinity"``, ``"1e400"``: YAML keeps them as text, the validation converts them)."""
+    members = _members(annotation)
+    if not any(m is float for m in members) or any(m is str or m is Any for m in members):
+        return False
+    try:
+        return not math.isfinite(float(value))
+    except ValueError:
+        return False
+
+
 def _models(annotation: Any) -> list[type[BaseModel]]:
     """The config models among the members of ``annotation``."""
     return [m for m in _members(annotation) if isinstance(m, type) and issubclass(m, BaseModel)]
@@ -149,6 +161,8 @@ def _raw_problems(value: Any, annotation: Any, path: str) -> list[str]:
             f"config field '{path}' = {value!r}: a true/false value where {expected} is expected"
         ]
     if isinstance(value, float) and not math.isfinite(value):
+        return [f"config field '{path}' = {value!r}: must be a finite number"]
+    if isinstance(value, str) and _non_finite_text(value, annotation):
         return [f"config field '{path}' = {value!r}: must be a finite number"]
     if isinstance(value, dict):
         model = _model_of(annotation, value)
