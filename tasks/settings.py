@@ -14,8 +14,9 @@ environment variable             what                                         de
                                  (``s3://bucket/prefix?endpoint=...``);
                                  wins over ``ILCIRL_ARTIFACT_ROOT``
 ``ILCIRL_PREFECT_HOME``          Prefect home (its SQLite DB, profiles)       ``<data>/prefect``
-``ILCIRL_PREFECT_RESULTS``       Prefect's local result storage (unused: no   ``<prefect>/results``
-                                 task persists results; kept inside data/)
+``ILCIRL_PREFECT_RESULTS``       Prefect's local result storage (no task      ``<prefect>/results``
+                                 persists results; a failed flow run leaves
+                                 its exception here; kept inside data/)
 ``MLFLOW_TRACKING_URI``          MLflow tracking store or server              ``sqlite:///<data>/mlflow.db``
 ``ILCIRL_MLFLOW_ARTIFACTS``      MLflow artifact location of the experiment   ``<data>/mlruns``
                                  (with an ``http(s)`` tracking server: unset
