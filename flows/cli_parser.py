@@ -16,6 +16,23 @@ class UsageError(ValueError):
     """A command-line argument is invalid."""
 
 
+class _Once(argparse.Action):
+    """An option that takes one value: given twice, a usage error instead of the last one
+    silently winning (``--only rto --only ltv`` would otherwise run ``ltv`` alone)."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        before = getattr(namespace, self.dest, None)
+        if before is not None:
+            parser.error(f"{option_string} given twice ({before}, {values}): give it once")
+        setattr(namespace, self.dest, values)
+
+
 def _add_overrides(p: argparse.ArgumentParser, help_text: str) -> None:
     p.add_argument(
         "--set",
@@ -49,11 +66,19 @@ def _add_run_commands(sub: Any) -> None:
         "such a run is recorded in MLflow only.",
     )
     _add_config_args(p)
-    p.add_argument("--only", choices=PIPELINE, help="run only this stage (upstream must be stored)")
     p.add_argument(
-        "--refresh", choices=PIPELINE, help="recompute this stage and the stages that depend on it"
+        "--only",
+        choices=PIPELINE,
+        action=_Once,
+        help="run only this stage (upstream must be stored)",
     )
-    p.add_argument("--until", choices=PIPELINE, help="stop after this stage")
+    p.add_argument(
+        "--refresh",
+        choices=PIPELINE,
+        action=_Once,
+        help="recompute this stage and the stages that depend on it",
+    )
+    p.add_argument("--until", choices=PIPELINE, action=_Once, help="stop after this stage")
 
     p = sub.add_parser(
         "status",
@@ -74,6 +99,7 @@ def _add_run_commands(sub: Any) -> None:
     p.add_argument(
         "--refresh",
         choices=EXPLORATION,
+        action=_Once,
         help="recompute this stage and the stages that depend on it",
     )
 
@@ -121,9 +147,9 @@ def _add_service_commands(sub: Any) -> None:
     _add_overrides(p, "overrides when RUN is a config")
     p.add_argument(
         "--out",
-        type=Path,
         default=None,
-        help="output file, or a folder to write it into (default: the data folder's reports/)",
+        help="output file, or a folder to write it into: an existing one, or a path ending "
+        "in / (default: the data folder's reports/)",
     )
 
 

@@ -14,6 +14,7 @@ import hashlib
 import html
 import json
 import logging
+import os
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -249,12 +250,20 @@ def render_html(
     )
 
 
-def build_report(run: str, overrides: list[str] | None = None, out: Path | None = None) -> Path:
+def names_a_config(run: str) -> bool:
+    """Whether ``ilcirl report``'s ``run`` is a config file (else a pipeline run id)."""
+    return run.endswith((".yaml", ".yml")) or Path(run).is_file()
+
+
+def build_report(
+    run: str, overrides: list[str] | None = None, out: Path | str | None = None
+) -> Path:
     """Write the HTML report of ``run`` (an MLflow pipeline run id or a config path).
 
-    ``out`` is the file to write, or an existing folder to write the default file name
-    into. A config report with overrides is named after the config and a hash of its
-    values (``config-quick-1a2b3c4d.html``), so it does not replace the plain config's.
+    ``out`` is the file to write, or a folder to write the default file name into: an
+    existing folder, or a path that ends with ``/`` (created if missing). A config report
+    with overrides is named after the config and a hash of its values
+    (``config-quick-1a2b3c4d.html``), so it does not replace the plain config's.
 
     Returns
     -------
@@ -268,7 +277,7 @@ def build_report(run: str, overrides: list[str] | None = None, out: Path | None 
     """
     store = default_store()
     experiment_id = None
-    if run.endswith((".yaml", ".yml")) or Path(run).is_file():
+    if names_a_config(run):
         config, entries = stages_from_config(run, overrides)
         name, title = f"config-{config['name']}", f"ilcirl report: config {config['name']}"
         if overrides:
@@ -289,9 +298,10 @@ def build_report(run: str, overrides: list[str] | None = None, out: Path | None 
             len(entries),
             ", ".join(missing),
         )
-    target = out
-    if target is None or target.is_dir():  # a folder: the default name in it
-        target = (target or get_settings().data_dir / "reports") / f"{name}.html"
+    folder = out is None or str(out).endswith(("/", os.sep)) or Path(out).is_dir()
+    target = Path(out) if out is not None else get_settings().data_dir / "reports"
+    if folder:  # the default name in it
+        target = target / f"{name}.html"
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_text(render_html(title, config, entries, store, experiment_id))
     return target

@@ -68,6 +68,24 @@ def test_unknown_stage_is_refused(capsys: pytest.CaptureFixture) -> None:
     assert "invalid choice: 'nope'" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "--only", "rto", "--only", "ltv"],
+        ["run", "--until", "rto", "--until", "ltv"],
+        ["run", "--refresh", "rto", "--refresh", "ltv"],
+        ["explore", "--refresh", "pretrain", "--refresh", "exploration"],
+    ],
+)
+def test_a_stage_option_given_twice_is_refused(
+    argv: list[str], capsys: pytest.CaptureFixture
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    assert f"{argv[1]} given twice ({argv[2]}, {argv[4]}): give it once" in capsys.readouterr().err
+
+
 def test_unreachable_tracking_fails_before_compute(
     data_dir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
 ) -> None:
@@ -258,6 +276,7 @@ def test_bad_values_give_one_line_and_rc_2_before_anything_starts(
         (["sweep", "--seeds", "0", "0"], "seed(s) [0] given more than once"),
         (["sweep", "--seeds", "-1"], "seeds [-1]: a seed is an integer >= 0"),
         (["sweep", "--scenarios", "nope"], "ilcirl sweep: unknown scenario(s) ['nope']"),
+        (["report", "0123abcd", "--set", "ilc.batches=3"], "--set applies to a config file"),
     ],
 )
 def test_bad_command_arguments_give_one_line_before_anything_starts(

@@ -213,6 +213,9 @@ def test_report_regenerates_from_artifacts_alone(tmp_path: Path, monkeypatch, ca
     into = build_report(str(cfg_file), overrides, folder)
     assert into.parent == folder and re.fullmatch(r"config-quick-[0-9a-f]{8}\.html", into.name)
     assert strip(into.read_text()) == strip(page.read_text())
+    # a folder that does not exist yet, written with a trailing /: created, the same name
+    fresh = build_report(str(cfg_file), overrides, f"{tmp_path / 'new' / 'reports'}/")
+    assert fresh.parent == tmp_path / "new" / "reports" and fresh.name == into.name
     caplog.clear()
     other = build_report(str(cfg_file), [*overrides, "online.episodes=4"], folder)
     assert other.parent == folder and other.name != into.name
