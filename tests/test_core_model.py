@@ -131,6 +131,18 @@ def test_a_key_given_twice_is_refused_and_a_missing_config_names_the_shipped_one
         load_config(tmp_path / "nope.yaml")
 
 
+def test_a_config_file_without_a_name_is_named_after_its_file(tmp_path):
+    (tmp_path / "my reactor+v2.yaml").write_text("seed: 3\n")
+    assert load_config(tmp_path / "my reactor+v2.yaml").name == "my reactor_v2"
+    assert load_config(tmp_path / "my reactor+v2.yaml", ["name=other"]).name == "other"
+    (tmp_path / "+++.yml").write_text("seed: 3\n")
+    assert load_config(tmp_path / "+++.yml").name == "config"
+    # a name in the file is kept; a dict without one still gets the model's default
+    (tmp_path / "named.yaml").write_text("name: given\n")
+    assert load_config(tmp_path / "named.yaml").name == "given"
+    assert config_from_dict({}).name == ExperimentConfig().name
+
+
 def test_config_is_frozen_and_hash_tracks_values():
     a, b = ExperimentConfig(), config_from_dict({"ilc": {"batches": 7}})
     with pytest.raises(Exception, match="frozen"):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from collections.abc import Hashable
 from pathlib import Path
 from typing import Annotated, Any, Union, get_args, get_origin
@@ -313,4 +314,14 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
         )
     if not isinstance(data, dict):
         raise ConfigError(f"config file {str(p)!r} must hold a mapping at top level")
+    if "name" not in data:  # named after its file, not after the paper's config
+        data = {"name": name_from_file(p), **data}
     return config_from_dict(apply_overrides(data, overrides))
+
+
+def name_from_file(path: Path) -> str:
+    """The run name of a config file that gives none: its file name without the suffix,
+    each character the name does not allow replaced by ``_`` (``my config+v2.yaml`` →
+    ``my config_v2``), ``config`` if nothing is left."""
+    name = re.sub(r"[^A-Za-z0-9_. \-]", "_", path.stem).strip(" _.-")[:100]
+    return name or "config"
