@@ -287,8 +287,13 @@ def cmd_ui(args: argparse.Namespace) -> int:
         tracker.check()
         print(f"MLflow is a server here: {experiment_url(tracker.uri, tracker.experiment_id())}")
         return 0
-    from flows.ui import serve_ui
+    from flows.ui import port_in_use, serve_ui
 
+    if port_in_use(args.port):
+        raise UsageError(
+            f"--port {args.port}: 127.0.0.1:{args.port} is in use (another `ilcirl ui`, "
+            "MLflow server or program); give another port with --port"
+        )
     tracker.check()
     return serve_ui(args.port, args.open, args.workers)
 

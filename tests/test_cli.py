@@ -86,6 +86,20 @@ def test_a_stage_option_given_twice_is_refused(
     assert f"{argv[1]} given twice ({argv[2]}, {argv[4]}): give it once" in capsys.readouterr().err
 
 
+def test_ui_on_a_port_in_use_is_one_line_before_anything_starts(
+    data_dir: Path, capsys: pytest.CaptureFixture
+) -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert main(["ui", "--port", str(port)]) == 2
+    assert f"--port {port}: 127.0.0.1:{port} is in use" in _one_line(capsys)
+    assert not data_dir.exists()  # no MLflow store created
+
+
 def test_unreachable_tracking_fails_before_compute(
     data_dir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
 ) -> None:
