@@ -318,6 +318,11 @@ def test_only_without_its_upstream_in_the_store_stops_before_prefect_starts(
         (b"# only a comment\n", "is empty"),
         (b"name: q\xff\n", "is not UTF-8 text"),
         (None, "is a directory"),
+        (b"name: q\nseed: [1,\n", "is not valid YAML: expected the node content"),
+        (
+            b"name: q\n  seed: 1\n",
+            "is not valid YAML: mapping values are not allowed here at line 2",
+        ),
     ],
 )
 def test_bad_config_files_give_one_line(

@@ -225,6 +225,14 @@ def _missing_file(p: Path) -> ConfigError:
     return ConfigError(f"config file {str(p)!r} does not exist{hint}")
 
 
+def _yaml_problem(err: yaml.YAMLError) -> str:
+    """One line for a YAML error: what is wrong and where (``line 3, column 5``)."""
+    problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+    mark = getattr(err, "problem_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    return f"{problem}{where}"
+
+
 def _parse_scalar(item: str, text: str) -> Any:
     try:
         return yaml.safe_load(text) if text.strip() else ""
@@ -306,7 +314,9 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # safe_load, repeated keys refused
     except yaml.YAMLError as err:
-        raise ConfigError(f"config file {str(p)!r} is not valid YAML: {err}") from None
+        raise ConfigError(
+            f"config file {str(p)!r} is not valid YAML: {_yaml_problem(err)}"
+        ) from None
     if data is None:
         raise ConfigError(
             f"config file {str(p)!r} is empty: a run needs its settings written down (start "
