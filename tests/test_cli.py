@@ -264,6 +264,7 @@ def _one_line(capsys: pytest.CaptureFixture) -> str:
         ("plant.V=nan", ["'plant.V' = 'nan'", "finite"]),
         ("disturbance.offset=-Infinity", ["'disturbance.offset' = '-Infinity'", "finite"]),
         ("online.alpha=1e400", ["'online.alpha' = '1e400'", "finite"]),
+        ("online.episodes=1e12", ["'online.episodes' = '1e12'", "YAML reads this as text"]),
         ("ilc.batches=true", ["'ilc.batches'", "True", "int is expected"]),
         ("online.episodes=1.0e+12", ["'online.episodes'", "1000000000000", "less than or equal"]),
         ("online.episodes=[1,", ["online.episodes=[1,", "not valid YAML"]),

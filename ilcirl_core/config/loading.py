@@ -114,6 +114,23 @@ def _non_finite_text(value: str, annotation: Any) -> bool:
         return False
 
 
+def _number_as_text(value: str, annotation: Any) -> bool:
+    """Whether ``value`` is a number YAML kept as text (``1e6``: YAML 1.1 wants ``1.0e+6``)
+    for a field that takes integers but neither floats nor text."""
+    members = _members(annotation)
+    if not any(m is int for m in members) or any(m in (float, str, Any) for m in members):
+        return False
+    try:
+        int(value)  # "12": the validation reads it as the integer it is
+        return False
+    except ValueError:
+        pass
+    try:
+        return math.isfinite(float(value))
+    except ValueError:
+        return False
+
+
 def _models(annotation: Any) -> list[type[BaseModel]]:
     """The config models among the members of ``annotation``."""
     return [m for m in _members(annotation) if isinstance(m, type) and issubclass(m, BaseModel)]
@@ -165,6 +182,11 @@ def _raw_problems(value: Any, annotation: Any, path: str) -> list[str]:
         return [f"config field '{path}' = {value!r}: must be a finite number"]
     if isinstance(value, str) and _non_finite_text(value, annotation):
         return [f"config field '{path}' = {value!r}: must be a finite number"]
+    if isinstance(value, str) and _number_as_text(value, annotation):
+        return [
+            f"config field '{path}' = {value!r}: YAML reads this as text, not a number; write "
+            "the whole number, or its exponent with a point and a sign (1.0e+6)"
+        ]
     if isinstance(value, dict):
         model = _model_of(annotation, value)
         if model is not None:
