@@ -160,8 +160,9 @@ def _add_diff_command(sub: Any) -> None:
         description="For every stage key both stores hold, say whether the artifacts are "
         "identical, the same but for wall-clock times, or different (and what differs: "
         "files, table columns with their largest difference, metrics). Keys only one store "
-        "holds are listed. Exits with 1 if a shared key differs or none is shared. Use it "
-        "to check that another commit, machine or worker count reproduces a run.",
+        "holds are listed. Exits with 1 if a shared key differs, is damaged in either store, "
+        "or none is shared. Use it to check that another commit, machine or worker count "
+        "reproduces a run.",
     )
     p.add_argument(
         "other",
