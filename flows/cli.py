@@ -303,12 +303,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     from flows.report import build_report, names_a_config
 
     if args.overrides and not names_a_config(args.run):
-        print(
-            f"ilcirl report: --set applies to a config file; {args.run!r} is taken as a "
-            "pipeline run id, whose report shows the values it ran with",
-            file=sys.stderr,
+        raise UsageError(
+            f"--set applies to a config file; {args.run!r} is taken as a pipeline run id, "
+            "whose report shows the values it ran with"
         )
-        return 2
     page = build_report(args.run, list(args.overrides), args.out)
     print(f"report written: {page}")
     return 0

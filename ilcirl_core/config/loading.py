@@ -102,33 +102,35 @@ def _accepts_bool(annotation: Any) -> bool:
     return any(m is bool or m is Any for m in _members(annotation))
 
 
-def _non_finite_text(value: str, annotation: Any) -> bool:
-    """Whether ``value`` is text a float field would read as ``inf`` or ``nan`` (``"inf"``,
-    ``"Infinity"``, ``"1e400"``: YAML keeps them as text, the validation converts them)."""
-    members = _members(annotation)
-    if not any(m is float for m in members) or any(m is str or m is Any for m in members):
-        return False
-    try:
-        return not math.isfinite(float(value))
-    except ValueError:
-        return False
+#: why a non-finite number is refused in a number field
+NOT_FINITE = "must be a finite number"
 
 
-def _number_as_text(value: str, annotation: Any) -> bool:
-    """Whether ``value`` is a number YAML kept as text (``1e6``: YAML 1.1 wants ``1.0e+6``)
-    for a field that takes integers but neither floats nor text."""
+def _text_number_problem(value: str, annotation: Any) -> str | None:
+    """What is wrong with text that a number field would convert, or None.
+
+    YAML keeps ``inf``, ``Infinity``, ``1e400`` (YAML 1.1 wants ``.inf``) and ``1e6`` (it
+    wants ``1.0e+6``) as text; the validation would turn the first into a non-finite float
+    and refuse the last as an unparseable integer. Fields that take text are left alone.
+    """
     members = _members(annotation)
-    if not any(m is int for m in members) or any(m in (float, str, Any) for m in members):
-        return False
+    if any(m is str or m is Any for m in members):
+        return None
     try:
-        int(value)  # "12": the validation reads it as the integer it is
-        return False
+        number = float(value)
     except ValueError:
-        pass
-    try:
-        return math.isfinite(float(value))
-    except ValueError:
-        return False
+        return None
+    if any(m is float for m in members):
+        return None if math.isfinite(number) else NOT_FINITE
+    if any(m is int for m in members) and math.isfinite(number):
+        try:
+            int(value)  # "12": the validation reads it as the integer it is
+        except ValueError:
+            return (
+                "YAML reads this as text, not a number; write the whole number, or its "
+                "exponent with a point and a sign (1.0e+6)"
+            )
+    return None
 
 
 def _models(annotation: Any) -> list[type[BaseModel]]:
@@ -178,15 +180,13 @@ def _raw_problems(value: Any, annotation: Any, path: str) -> list[str]:
         return [
             f"config field '{path}' = {value!r}: a true/false value where {expected} is expected"
         ]
+    problem = None
     if isinstance(value, float) and not math.isfinite(value):
-        return [f"config field '{path}' = {value!r}: must be a finite number"]
-    if isinstance(value, str) and _non_finite_text(value, annotation):
-        return [f"config field '{path}' = {value!r}: must be a finite number"]
-    if isinstance(value, str) and _number_as_text(value, annotation):
-        return [
-            f"config field '{path}' = {value!r}: YAML reads this as text, not a number; write "
-            "the whole number, or its exponent with a point and a sign (1.0e+6)"
-        ]
+        problem = NOT_FINITE
+    elif isinstance(value, str):
+        problem = _text_number_problem(value, annotation)
+    if problem is not None:
+        return [f"config field '{path}' = {value!r}: {problem}"]
     if isinstance(value, dict):
         model = _model_of(annotation, value)
         if model is not None:
@@ -259,9 +259,8 @@ def _parse_scalar(item: str, text: str) -> Any:
     try:
         return yaml.safe_load(text) if text.strip() else ""
     except yaml.YAMLError as err:
-        mark = getattr(err, "problem", None) or str(err).splitlines()[0]
         raise ConfigError(
-            f"override {item!r}: the value {text!r} is not valid YAML ({mark})"
+            f"override {item!r}: the value {text!r} is not valid YAML ({_yaml_problem(err)})"
         ) from None
 
 
