@@ -157,7 +157,7 @@ class LiftedBatchFilter:
         """``x̂ += Ψ_u(t) (u − u_cur(t))``, ``u_cur(t) = u``: the mean part of Eq. 35 alone."""
         sl = slice(t * self.nu, (t + 1) * self.nu)
         du = u - self.u_cur[sl]
-        self.x_hat += du @ self._Psi_u_rows[sl]
+        self.x_hat += np.dot(du, self._Psi_u_rows[sl])
         self.u_cur[sl] = u
 
     def update_batch(self, Z: FloatArray, y_lab: FloatArray) -> None:

@@ -11,6 +11,7 @@ rank-k BLAS updates of one triangle.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -137,6 +138,21 @@ def kf_update_selected(
     return KalmanUpdate(x_new, P_new, K, e, S)
 
 
+@lru_cache(maxsize=4096)
+def _upper_positions(n: int, idx_bytes: bytes) -> IndexArray:
+    """Where ``P[i, j]`` lives in the upper triangle of an ``n × n`` Fortran-ordered array,
+    as flat positions, for every ``i`` and each ``j`` of ``idx`` (given as its ``intp``
+    bytes): ``(len(idx), n)``, read-only.
+
+    ``P[i, j] = U[i, j]`` (position ``i + j n``) for ``i ≤ j``, else ``U[j, i]`` (``j + i n``).
+    """
+    j = np.frombuffer(idx_bytes, dtype=np.intp)[:, None]
+    i = np.arange(n)[None, :]
+    pos = np.where(i <= j, i + j * n, j + i * n)
+    pos.flags.writeable = False
+    return pos
+
+
 class SymmetricCovariance:
     """A covariance ``P`` changed in place by the rank-k updates of the within-batch filter.
 
@@ -165,12 +181,9 @@ class SymmetricCovariance:
 
     def columns(self, idx: IndexArray) -> FloatArray:
         """``P[:, idx]`` read from the upper triangle, Fortran-ordered ``(n, len(idx))``."""
-        U = self.U
-        C = np.empty((self.n, len(idx)), order="F")
-        for k, j in enumerate(idx):
-            C[: j + 1, k] = U[: j + 1, j]
-            C[j + 1 :, k] = U[j, j + 1 :]
-        return C
+        idx = np.asarray(idx, dtype=np.intp)
+        pos = _upper_positions(self.n, idx.tobytes())
+        return np.take(self.U.ravel(order="F"), pos).T  # one gather, no Python loop
 
     def add(self, V: FloatArray, alpha: float = 1.0) -> None:
         """``P ← P + α V Vᵀ`` for ``V`` of shape ``(n, k)`` (Eq. 36 with ``V = V(t)``)."""

@@ -23,13 +23,15 @@ the solvers of :mod:`ilcirl_core.qp_backends` (:data:`~ilcirl_core.qp_backends.Q
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
 from ilcirl_core.ltv import LTVModel
 from ilcirl_core.plant import BatchPlant, FloatArray
-from ilcirl_core.qp_backends import QPBackend, feasible, make_backend
+from ilcirl_core.qp_backends import QPBackend, make_backend, within_bounds
 
 #: a solve whose slack exceeds this needed the soft constraints (counted as a fallback)
 SLACK_TOL = 1e-6
@@ -46,7 +48,8 @@ class QPSolution:
     slack
         Largest path-constraint violation the plan accepts (0 when the hard rows hold).
     objective
-        Eq. 57 at the plan (without the slack penalty).
+        Eq. 57 at the plan (without the slack penalty), computed when read: the informer's
+        step does not need it.
     softened
         True if any path constraint needed slack (hard problem infeasible or nearly so).
     solver_ok
@@ -55,9 +58,14 @@ class QPSolution:
 
     u: FloatArray
     slack: float
-    objective: float
     softened: bool
     solver_ok: bool
+    _cost: Callable[[], float] = field(repr=False, compare=False)
+
+    @property
+    def objective(self) -> float:
+        """Eq. 57 at the plan (without the slack penalty)."""
+        return self._cost()
 
 
 @dataclass(frozen=True)
@@ -244,12 +252,18 @@ class ILCQP:
             n = N * nu
             self.H[:n, :n] += self._G_tr_g @ self._G_tr
         self.A = constraint_matrix(self.rows.Psi_h)
+        self._z_Az = np.vstack([np.eye(self.nv), self.A])  # [z; A z] in one product
         self._u_lb, self._u_ub = np.tile(plant.u_lb, N), np.tile(plant.u_ub, N)
         self._lo, self._hi = self._bound_templates()
+        self._row_lb, self._row_ub = self._row_templates()
         self._g = np.zeros(self.nv)
         self._g[-1] = self.rho  # ρ s
+        # views of the parts of g and of the bounds that each solve writes
+        n, nv, nc = N * nu, self.nv, self.nc
+        self._g_u, self._lo_u, self._hi_u = self._g[:n], self._lo[:n], self._hi[:n]
+        self._lo_rows, self._hi_rows = self._lo[nv : nv + nc], self._hi[nv + nc :]
         # the affine data of one solve in two products: [a; base] = offset + X x̂ − U u_cur
-        n_term = len(self.term_rows)
+        self._n_term = n_term = len(self.term_rows)
         sel = np.zeros((n_term, N * nx))
         sel[np.arange(n_term), self.term_rows] = 1.0
         self._X_map = np.vstack([sel, self.rows.J])
@@ -271,6 +285,15 @@ class ILCQP:
         lo[n] = 0.0  # s ≥ 0
         return lo, hi
 
+    def _row_templates(self) -> tuple[FloatArray, FloatArray]:
+        """Per step ``t``, the path rows' bounds with the rows of the steps ``≤ t`` dropped
+        (``−inf``/``+inf``), ``(N + 1, N n_h)`` each."""
+        r = self.rows
+        lb, ub = np.tile(r.lb, (self.N + 1, 1)), np.tile(r.ub, (self.N + 1, 1))
+        for t in range(self.N + 1):
+            lb[t, : t * r.n_h], ub[t, : t * r.n_h] = -np.inf, np.inf
+        return lb, ub
+
     def _affine(self, x_hat: FloatArray, u_cur: FloatArray) -> tuple[FloatArray, FloatArray]:
         """The data of one solve that depend on ``x̂`` and ``u_cur``.
 
@@ -286,22 +309,20 @@ class ILCQP:
         c = self._X_map @ x_hat
         c -= self._U_map @ u_cur
         c += self._offset
-        n_term = len(self.term_rows)
-        return c[:n_term], c[n_term:]
+        return c[: self._n_term], c[self._n_term :]
 
     def _linear_term(
         self, a: FloatArray, u_cur: FloatArray, u_prev: FloatArray | None
     ) -> FloatArray:
         """``g``: Eq. 57's terminal terms ``2 Gᵀ W a + Gᵀ c`` (and the move term) for ``u``,
         ρ for ``s``."""
-        n = self.N * self.nu
-        g = self._g
-        np.dot(self._GtW2, a, out=g[:n])
-        g[:n] += self._Gtc
+        g_u = self._g_u  # the u part of self._g
+        np.dot(self._GtW2, a, out=g_u)
+        g_u += self._Gtc
         if self._has_move:
             ref = u_cur if u_prev is None else np.asarray(u_prev, float).reshape(-1)
-            g[:n] -= 2.0 * self.move_weight * ref
-        return g
+            g_u -= 2.0 * self.move_weight * ref
+        return self._g
 
     def row_std(self, P: FloatArray) -> FloatArray:
         """Standard deviation of every linearized path row under a covariance ``P`` of ``x̂``.
@@ -322,22 +343,18 @@ class ILCQP:
     ) -> None:
         """Bounds at step ``t``: past inputs fixed, path rows of the steps after ``t``
         (each row tightened by ``tighten``, if given)."""
-        nu, nv, nc = self.nu, self.nv, self.nc
-        lo, hi, r = self._lo, self._hi, self.rows
-        n = self.N * nu
-        lo[:n], hi[:n] = self._u_lb, self._u_ub
-        lo[: t * nu] = hi[: t * nu] = u_cur[: t * nu]  # u(τ) = u_cur(τ), τ < t
-        if nc == 0:
+        lo_u, hi_u, past = self._lo_u, self._hi_u, t * self.nu
+        lo_u[:], hi_u[:] = self._u_lb, self._u_ub
+        lo_u[:past] = hi_u[:past] = u_cur[:past]  # u(τ) = u_cur(τ), τ < t
+        if self.nc == 0:
             return
-        # lb ≤ base + Ψ_h u ≤ ub, softened: Ψ_h u + s ≥ lb − base and Ψ_h u − s ≤ ub − base
-        np.subtract(r.lb, base, out=lo[nv : nv + nc])
-        np.subtract(r.ub, base, out=hi[nv + nc :])
+        # lb ≤ base + Ψ_h u ≤ ub, softened: Ψ_h u + s ≥ lb − base and Ψ_h u − s ≤ ub − base;
+        # the rows of the steps ≤ t are dropped: their bounds in the templates are ∓inf
+        np.subtract(self._row_lb[t], base, out=self._lo_rows)
+        np.subtract(self._row_ub[t], base, out=self._hi_rows)
         if tighten is not None:
-            lo[nv : nv + nc] += tighten
-            hi[nv + nc :] -= tighten
-        past = t * r.n_h  # rows of the steps ≤ t are dropped
-        lo[nv : nv + past] = -np.inf
-        hi[nv + nc : nv + nc + past] = np.inf
+            self._lo_rows += tighten
+            self._hi_rows -= tighten
 
     def solve(
         self,
@@ -380,13 +397,13 @@ class ILCQP:
         self._qp_bounds(t, base, u_cur, tighten)
         lo, hi = self._lo, self._hi
         z = self.backend.solve(g, lo, hi)
-        if z is None or not feasible(z, self.A, lo, hi):
+        if z is None or not within_bounds(self._z_Az @ z, lo, hi):  # the acceptance check
             # explicit fallback: keep the current plan (past fixed), clipped to bounds
             u = np.minimum(np.maximum(u_cur, lo[:n]), hi[:n])
-            return QPSolution(u.reshape(N, nu), 0.0, self._objective(a, u), True, False)
-        u = np.minimum(np.maximum(z[:n], lo[:n]), hi[:n])
+            return QPSolution(u.reshape(N, nu), 0.0, True, False, partial(self._objective, a, u))
+        u = np.minimum(np.maximum(z[:n], self._lo_u), self._hi_u)
         s = max(float(z[n]), 0.0)
-        return QPSolution(u.reshape(N, nu), s, self._objective(a, u), s > SLACK_TOL, True)
+        return QPSolution(u.reshape(N, nu), s, s > SLACK_TOL, True, partial(self._objective, a, u))
 
     def objective(self, x_hat: FloatArray, u_cur: FloatArray, u: FloatArray) -> float:
         """Eq. 57 for plan ``u`` under the prediction ``x̂ + Ψ_u (u − u_cur)``."""

@@ -9,6 +9,7 @@ accepted only if it is primal feasible (:func:`feasible`).
 
 from __future__ import annotations
 
+import math
 from contextlib import nullcontext
 from typing import Protocol
 
@@ -35,9 +36,14 @@ def feasible(
     The acceptance test of every solution: stricter than trusting a solver's status flag,
     and the only test available through CasADi's packed call.
     """
-    r = np.concatenate((z, A @ z))
-    worst = max((lo - r).max(), (r - hi).max())  # nan if z is not finite
-    return bool(worst <= tol)
+    return within_bounds(np.concatenate((z, A @ z)), lo, hi, tol)
+
+
+def within_bounds(
+    r: FloatArray, lo: FloatArray, hi: FloatArray, tol: float = FEASIBILITY_TOL
+) -> bool:
+    """Whether ``lo ≤ r ≤ hi`` holds to ``tol`` (False if ``r`` has a NaN)."""
+    return bool(np.maximum(lo - r, r - hi).max() <= tol)  # nan propagates: False
 
 
 class QPBackend(Protocol):
@@ -100,7 +106,8 @@ class DaqpBackend:
             m.update(f=g, bupper=hi, blower=lo, sense=self._cold)
         z, _, flag, info = m.solve()
         self.retried = False
-        if self.warm_start and (flag <= 0 or not np.isfinite(z).all()):
+        # z·z is finite exactly when every entry is (short of |z| > 1e154): one BLAS call
+        if self.warm_start and (flag <= 0 or not math.isfinite(z @ z)):
             # a stale active set: a row active last time may be gone now (its bound is ±inf
             # once its step is past), which DAQP answers with NaN; retry from scratch
             m.update(sense=self._cold)

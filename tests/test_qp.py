@@ -141,6 +141,16 @@ def test_recorded_sets_cover_the_cases(recorded):
     assert not any(s.softened for *_, s in recorded["plain"][2])
 
 
+def test_a_solutions_objective_is_that_of_its_own_problem(recorded):
+    """The objective is computed when read: later solves must not change an earlier one's."""
+    plant, model, calls, _ = recorded["plain"]
+    qp = ILCQP(model, plant, solver="daqp")
+    sols = [qp.solve(x_hat, u_cur, t) for x_hat, u_cur, t, _ in calls[:10]]
+    for (x_hat, u_cur, _, _), sol in zip(calls[:10], sols, strict=True):
+        assert sol.objective == qp.objective(x_hat, u_cur, sol.u)
+    assert len({sol.objective for sol in sols}) == 10
+
+
 def test_reactor_rows_are_the_temperature_entries_exactly():
     _, _, _, plant, model = rto_ltv("paper")
     rows = path_rows(model, plant)
@@ -190,6 +200,34 @@ def test_feasibility_check():
     assert not feasible(np.array([-0.1, 0.5]), A, lo, hi)  # bound violated
     assert feasible(np.array([1.0, 0.5 + 5e-7]), A, lo, hi)  # within tolerance
     assert not feasible(np.array([np.nan, 0.5]), A, lo, hi)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_daqp_retries_from_scratch_when_the_warm_start_returns_a_non_finite_point(bad):
+    H, A = np.eye(2), np.array([[1.0, 1.0]])
+    lo, hi = np.array([-10.0, -10.0, -np.inf]), np.array([10.0, 10.0, 0.5])
+    backend = DaqpBackend(H, A, lo, hi)
+    real = backend._model
+
+    calls: list[list[str]] = []
+
+    class StaleOnce:  # the warm-started solve answers with one non-finite entry
+        def update(self, **kw):
+            calls.append(sorted(kw))
+            real.update(**kw)
+
+        def solve(self):
+            z, f, flag, info = real.solve()
+            if len(calls) == 1:
+                z = z.copy()
+                z[1] = bad
+            return z, f, flag, info
+
+    backend._model = StaleOnce()  # type: ignore[assignment]
+    z = backend.solve(np.array([-1.0, -1.0]), lo, hi)
+    np.testing.assert_allclose(z, [0.25, 0.25])  # min ½|z|² − 1ᵀz on z₁ + z₂ ≤ 0.5
+    assert backend.retried
+    assert calls == [["blower", "bupper", "f"], ["sense"]]
 
 
 # -------------------------------------------------------------- a plant with two inputs
