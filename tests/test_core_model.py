@@ -100,6 +100,18 @@ def test_bad_values_name_field_value_and_range(override, needle):
     assert needle in str(err.value)
 
 
+def test_a_bad_value_names_the_file_it_came_from_and_the_overrides(tmp_path):
+    mine = tmp_path / "mine.yaml"
+    mine.write_text("ppo:\n  batch_size: -3\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(mine)
+    assert str(err.value).endswith(f"(in config file {str(mine)!r})")
+    assert "'ppo.batch_size' = -3" in str(err.value)
+    with pytest.raises(ConfigError) as err:
+        load_config(ROOT / "configs" / "quick.yaml", ["ilc.batches=3", "ppo.batch_size=1"])
+    assert str(err.value).endswith("with the overrides ilc.batches=3, ppo.batch_size=1)")
+
+
 def test_override_parsing_and_missing_file(tmp_path):
     cfg = load_config(ROOT / "configs" / "quick.yaml", ["ilc.batches=3", "online.seeds=[1, 2]"])
     assert cfg.ilc.batches == 3 and cfg.online.seeds == (1, 2)

@@ -347,7 +347,14 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
         raise ConfigError(f"config file {str(p)!r} must hold a mapping at top level")
     if "name" not in data:  # named after its file, not after the paper's config
         data = {"name": name_from_file(p), **data}
-    return config_from_dict(apply_overrides(data, overrides))
+    merged = apply_overrides(data, overrides)
+    try:
+        return config_from_dict(merged)
+    except ConfigError as err:  # say where the values came from
+        given = f"config file {str(p)!r}"
+        if overrides:
+            given += " with the overrides " + ", ".join(overrides)
+        raise ConfigError(f"{err} (in {given})") from None
 
 
 def name_from_file(path: Path) -> str:
