@@ -227,6 +227,19 @@ def test_group_clipping_is_per_group():
     assert float(c.grad.norm()) == pytest.approx(0.5, rel=1e-5)
 
 
+def test_a_global_clip_at_inf_leaves_every_gradient_as_it_is():
+    """Why the update with the imitation term skips SB3's global clip when it is off (inf)."""
+    gen = th.Generator().manual_seed(0)
+    params = [th.nn.Parameter(th.zeros(s)) for s in ((7, 5), (5,), (3,))]
+    for p in params:
+        p.grad = th.randn(p.shape, generator=gen) * 1e3
+    p.grad[0] = -0.0
+    before = [p.grad.clone() for p in params]
+    th.nn.utils.clip_grad_norm_(params, float("inf"))
+    assert all(th.equal(p.grad, b) for p, b in zip(params, before, strict=True))
+    assert all(th.equal(p.grad.signbit(), b.signbit()) for p, b in zip(params, before, strict=True))
+
+
 def test_seeded_training_reproducible_and_reload(cfg, tmp_path):
     def train():
         m = ppo.make_ppo(cfg, TrackEnv(), seed=3)

@@ -8,6 +8,7 @@ both terms added to the loss of every minibatch.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -132,7 +133,9 @@ def train_with_imitation(model: IlcirlPPO, weight: float) -> None:  # SB3's PPO.
                 break
             model.policy.optimizer.zero_grad()
             loss.backward()
-            th.nn.utils.clip_grad_norm_(model.policy.parameters(), model.max_grad_norm)
+            if math.isfinite(model.max_grad_norm):  # SB3's global clip; IlcirlPPO sets inf,
+                # where it would scale every gradient by exactly 1 (GroupClippedAdam clips)
+                th.nn.utils.clip_grad_norm_(model.policy.parameters(), model.max_grad_norm)
             model.policy.optimizer.step()
         model._n_updates += 1
         if stop:
