@@ -227,6 +227,23 @@ def test_group_clipping_is_per_group():
     assert float(c.grad.norm()) == pytest.approx(0.5, rel=1e-5)
 
 
+def test_the_policy_switches_its_modules_mode_only_when_it_changes(cfg, monkeypatch):
+    pol = ppo.make_ppo(cfg, TrackEnv(), seed=0).policy
+    pol.set_training_mode(True)
+    assert all(m.training for m in pol.modules())
+    pol.set_training_mode(False)
+    assert not any(m.training for m in pol.modules())
+    walks = []
+    train = th.nn.Module.train
+    monkeypatch.setattr(
+        th.nn.Module, "train", lambda m, mode=True: walks.append(m) or train(m, mode)
+    )
+    pol.set_training_mode(False)  # as predict does before every action
+    assert walks == []
+    pol.set_training_mode(True)
+    assert walks and all(m.training for m in pol.modules())
+
+
 def test_a_global_clip_at_inf_leaves_every_gradient_as_it_is():
     """Why the update with the imitation term skips SB3's global clip when it is off (inf)."""
     gen = th.Generator().manual_seed(0)

@@ -93,6 +93,17 @@ class TwoGroupPolicy(ActorCriticPolicy):
         self.group_max_grad_norm = group_max_grad_norm
         super().__init__(*args, **kwargs)
 
+    def set_training_mode(self, mode: bool) -> None:
+        """SB3's switch of every module to ``mode``, skipped when the policy is in it already.
+
+        ``predict`` switches on every call, and the walk over the policy's 16 modules was a
+        fifth of a deterministic action (48 of 251 µs). The modes change no number here (no
+        dropout, no normalization layers); every switch the stages make goes through this
+        method, which keeps the modules' modes equal to the policy's.
+        """
+        if self.training != mode:
+            super().set_training_mode(mode)
+
     def actor_parameters(self) -> list[th.nn.Parameter]:
         """Parameters of the mean path and the log-std."""
         return [
