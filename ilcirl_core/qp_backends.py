@@ -4,7 +4,8 @@ Each solves ``min ½ zᵀ H z + gᵀ z`` s.t. ``lo ≤ [z; A z] ≤ hi`` with ``
 (:class:`QPBackend`): DAQP's dense dual active set called directly and warm-started from the
 previous solve's active set (:class:`DaqpBackend`, the default), or a CasADi ``conic`` plugin
 (:class:`ConicBackend`: qpOASES, the reference; OSQP; DAQP through CasADi). Every solution is
-accepted only if it is primal feasible (:func:`feasible`).
+accepted only if it is primal feasible (:func:`feasible`; :class:`~ilcirl_core.qp.ILCQP`
+makes the same check as one product with ``[I; A]`` and :func:`within_bounds`).
 """
 
 from __future__ import annotations
