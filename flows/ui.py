@@ -33,6 +33,19 @@ from tasks.tracking import Tracker, experiment_url
 #: the environment of ``mlflow ui``: no job runner (see the module docstring)
 UI_ENV = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
 
+#: a deprecation MLflow's server meets in its own import of Starlette (two lines of source
+#: on every start that no user of this command can act on)
+QUIET_WARNINGS = "ignore:starlette.middleware.wsgi is deprecated"
+
+
+def ui_env(base: dict[str, str]) -> dict[str, str]:
+    """The server's environment: ``base`` with :data:`UI_ENV`, and :data:`QUIET_WARNINGS`
+    after any warning filters ``base`` sets (``PYTHONWARNINGS``)."""
+    env = {**base, **UI_ENV}
+    prior = base.get("PYTHONWARNINGS", "")
+    env["PYTHONWARNINGS"] = f"{prior},{QUIET_WARNINGS}" if prior else QUIET_WARNINGS
+    return env
+
 
 def ui_command(port: int = 5000, host: str = "127.0.0.1", workers: int = 1) -> list[str]:
     """The ``mlflow ui`` command line for the embedded store, bound to ``host``."""
@@ -94,7 +107,7 @@ def serve_ui(port: int = 5000, open_browser: bool = False, workers: int = 1) -> 
     exp_id = tracker.experiment_id()  # created (as a machine-learning experiment) if absent
     base = f"http://127.0.0.1:{port}"
     url = experiment_url(base, exp_id)
-    server = Supervised(ui_command(port, workers=workers), env={**os.environ, **UI_ENV})
+    server = Supervised(ui_command(port, workers=workers), env=ui_env(dict(os.environ)))
     stopping: list[int] = []
 
     def stop(signum: int, frame: FrameType | None) -> None:

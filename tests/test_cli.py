@@ -142,6 +142,26 @@ def test_ui_binds_to_localhost_on_the_embedded_store(data_dir: Path) -> None:
     assert ui_command(5123, workers=3)[cmd.index("--workers") + 1] == "3"
 
 
+def test_ui_server_env_hides_starlettes_deprecation_and_keeps_the_users_filters() -> None:
+    warn = (
+        "import warnings; warnings.warn('starlette.middleware.wsgi is deprecated and will be "
+        "removed', UserWarning); warnings.warn('another one', UserWarning)"
+    )
+
+    def stderr(env: dict[str, str]) -> str:
+        run = subprocess.run([sys.executable, "-c", warn], env=env, capture_output=True, text=True)
+        return run.stderr
+
+    base = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
+    assert "starlette.middleware.wsgi" in stderr(base)
+    quiet = stderr(flows.ui.ui_env(base))
+    assert "starlette.middleware.wsgi" not in quiet and "another one" in quiet
+    mine = flows.ui.ui_env({**base, "PYTHONWARNINGS": "ignore:another one"})
+    assert mine["PYTHONWARNINGS"].startswith("ignore:another one,")
+    assert mine["MLFLOW_SERVER_ENABLE_JOB_EXECUTION"] == "false"
+    assert stderr(mine) == ""
+
+
 def test_ui_starts_its_server_with_the_workers_asked_for_and_no_job_runner(
     data_dir: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
