@@ -2,7 +2,9 @@
 
 * filter + lean policy (:class:`ilcirl_core.deploy.LeanController`: numpy actor + Kalman
   filter, no QP, no torch) against filter + informer QP (``HierarchicalILC.action``);
-* the policy alone: SB3 ``predict(deterministic=True)`` against the numpy actor.
+* the policy alone: SB3 ``predict(deterministic=True)`` against the numpy actor, and
+  against ``predict`` with SB3's own switch of every module's mode on each call (what
+  :meth:`~ilcirl_core.rl.ppo.TwoGroupPolicy.set_training_mode` skips).
 
 The agent is a Table-2 policy cloned on the informer (a few seconds of BC); the compute
 does not depend on the weights. Run: ``.venv/bin/python benchmarks/bench_lean_controller.py``
@@ -11,11 +13,13 @@ does not depend on the weights. Run: ``.venv/bin/python benchmarks/bench_lean_co
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 from pathlib import Path
 
 import numpy as np
+from stable_baselines3.common.policies import ActorCriticPolicy
 
 from ilcirl_core import stages
 from ilcirl_core.config import load_config
@@ -93,6 +97,15 @@ def main(batches: int = 10) -> None:  # a benchmark script: its steps in order
         for o in obs:
             actor(o)
         t_np = (time.perf_counter() - t0) / len(obs)
+        # SB3's own mode switch, which walks every module on each predict
+        agent.policy.set_training_mode = functools.partial(  # type: ignore[method-assign]
+            ActorCriticPolicy.set_training_mode, agent.policy
+        )
+        t0 = time.perf_counter()
+        for o in obs:
+            agent.predict(o, deterministic=True)
+        t_walk = (time.perf_counter() - t0) / len(obs)
+        del agent.policy.set_training_mode
     ml, mi = float(np.median(t_lean)), float(np.median(t_ilc))
     print(f"steps timed per controller                      : {len(t_lean)}")
     print(f"filter + lean policy (numpy), median per step    : {ml * 1e3:8.3f} ms")
@@ -101,6 +114,7 @@ def main(batches: int = 10) -> None:  # a benchmark script: its steps in order
     print(f"SB3 predict(deterministic), per call             : {t_sb3 * 1e6:8.1f} us")
     print(f"numpy actor, per call                            : {t_np * 1e6:8.1f} us")
     print(f"ratio SB3 / numpy                                : {t_sb3 / t_np:8.1f}x")
+    print(f"SB3 predict, modes switched on every call        : {t_walk * 1e6:8.1f} us")
 
 
 if __name__ == "__main__":

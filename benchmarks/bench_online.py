@@ -151,6 +151,21 @@ def stage5_run(
     return Timing(train, episodes * cfg.time.steps, updates), total
 
 
+def global_clip_per_minibatch(cfg: ExperimentConfig, repeat: int = 2000) -> float:
+    """Seconds of SB3's global gradient clip at ``inf`` on the Table-2 policy: the call that
+    stage 5's update (``train_with_imitation``) skips, and SB3's own update (the floor's)
+    makes for every minibatch."""
+    import torch as th
+
+    policy = make_ppo(cfg, TrivialEnv(cfg.time.steps), seed=0).policy
+    for p in policy.parameters():
+        p.grad = th.randn_like(p)
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        th.nn.utils.clip_grad_norm_(policy.parameters(), float("inf"))
+    return (time.perf_counter() - t0) / repeat
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=str(ROOT / "configs" / "paper.yaml"))
@@ -178,6 +193,7 @@ def main() -> None:
         ltv = stages.run_ltv(cfg, rto).tables
         stage5, total = stage5_run(cfg, args.episodes, rto, ltv)
         env_alone = env_alone_per_step(cfg, args.episodes, rto, ltv)
+        clip = global_clip_per_minibatch(cfg)
     n = cfg.ppo.n_steps
     print(f"machine load (1, 5, 15 min) before: {load0}, after: {os.getloadavg()}")
     print(f"K = {args.episodes} episodes of {cfg.time.steps} steps, Table-2 PPO (n_steps {n})")
@@ -197,6 +213,11 @@ def main() -> None:
         f"  rollouts alone {stage5.rollout_per_step() / floor.rollout_per_step():.2f}x,"
         f" an update alone {update:.2f}x,"
         f" as run {stage5.per_step() / floor.per_step():.2f}x"
+    )
+    per_update = clip * cfg.ppo.n_epochs * (n // cfg.ppo.batch_size)
+    print(
+        f"SB3's global clip at inf (skipped in stage 5's update): {clip * 1e6:.1f} us per"
+        f" minibatch, {per_update * 1e3:.1f} ms per update"
     )
 
 

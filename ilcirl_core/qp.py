@@ -399,7 +399,7 @@ class ILCQP:
         z = self.backend.solve(g, lo, hi)
         if z is None or not within_bounds(self._z_Az @ z, lo, hi):  # the acceptance check
             # explicit fallback: keep the current plan (past fixed), clipped to bounds
-            u = np.minimum(np.maximum(u_cur, lo[:n]), hi[:n])
+            u = np.minimum(np.maximum(u_cur, self._lo_u), self._hi_u)
             return QPSolution(u.reshape(N, nu), 0.0, True, False, partial(self._objective, a, u))
         u = np.minimum(np.maximum(z[:n], self._lo_u), self._hi_u)
         s = max(float(z[n]), 0.0)

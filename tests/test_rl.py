@@ -250,7 +250,7 @@ def test_a_global_clip_at_inf_leaves_every_gradient_as_it_is():
     params = [th.nn.Parameter(th.zeros(s)) for s in ((7, 5), (5,), (3,))]
     for p in params:
         p.grad = th.randn(p.shape, generator=gen) * 1e3
-    p.grad[0] = -0.0
+    params[-1].grad[0] = -0.0  # a signed zero stays one
     before = [p.grad.clone() for p in params]
     th.nn.utils.clip_grad_norm_(params, float("inf"))
     assert all(th.equal(p.grad, b) for p, b in zip(params, before, strict=True))

@@ -97,7 +97,8 @@ class TwoGroupPolicy(ActorCriticPolicy):
         """SB3's switch of every module to ``mode``, skipped when the policy is in it already.
 
         ``predict`` switches on every call, and the walk over the policy's 16 modules was a
-        fifth of a deterministic action (48 of 251 µs). The modes change no number here (no
+        fifth of a deterministic action (``benchmarks/bench_lean_controller.py`` times both).
+        The modes change no number here (no
         dropout, no normalization layers); every switch the stages make goes through this
         method, which keeps the modules' modes equal to the policy's.
         """
