@@ -23,6 +23,7 @@ from flows.registry import (
     format_duration,
     preview,
     resolve_config_path,
+    upstream_map,
 )
 from ilcirl_core.config import ExperimentConfig, load_config
 from tasks._run import progress_mode
@@ -100,6 +101,17 @@ def print_plan(
             f"  {len(computing)} stage(s) to compute, {format_duration(total)} in total "
             f"(longest: {top.name}, {format_duration(top.seconds)})"
         )
+        from tasks._pool import estimated_wall, side_by_side
+
+        names, upstream = [r.name for r in computing], upstream_map(stages)
+        _, workers = side_by_side(names, upstream)
+        if workers > 1:
+            secs = {r.name: r.seconds for r in computing}
+            wall = estimated_wall(names, upstream, secs, workers)
+            print(
+                f"  {format_duration(wall)} side by side in {workers} processes (the stages "
+                "alone: starting Prefect and the report add to it)"
+            )
     else:
         stored = sum(r.outcome == "store" for r in rows)
         skipped = len(rows) - stored

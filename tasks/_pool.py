@@ -400,6 +400,36 @@ def critical_paths(
     return after
 
 
+def estimated_wall(
+    names: Sequence[str],
+    upstream: Mapping[str, Sequence[str]],
+    seconds: Mapping[str, float],
+    workers: int,
+) -> float:
+    """How long the stages ``names`` (in run order) take on ``workers`` processes, each
+    stage its estimated ``seconds``: list scheduling as the stage pool does it (whenever a
+    process is free, of the stages whose upstream is done the one with the longest
+    :func:`critical_paths` starts). Stages not in ``names`` count as done."""
+    paths = critical_paths(names, upstream, seconds)
+    waiting, done = list(names), set()
+    running: list[tuple[float, str]] = []  # a heap of (finish, name)
+    now, free = 0.0, max(int(workers), 1)
+    while waiting or running:
+        ready = [
+            n for n in waiting if all(u in done or u not in paths for u in upstream.get(n, ()))
+        ]
+        for n in sorted(ready, key=lambda n: -paths[n])[:free]:
+            waiting.remove(n)
+            heapq.heappush(running, (now + float(seconds.get(n, 0.0)), n))
+            free -= 1
+        if not running:  # nothing can start: a cycle or an unknown upstream (not a DAG)
+            raise ValueError(f"stages {waiting} wait on each other")
+        now, n = heapq.heappop(running)
+        done.add(n)
+        free += 1
+    return now
+
+
 def side_by_side(
     computing: Sequence[str], upstream: Mapping[str, Sequence[str]]
 ) -> tuple[set[str], int]:

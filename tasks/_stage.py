@@ -16,9 +16,12 @@ Nothing here imports Prefect: a stage runs the same from a notebook, a test or t
 
 from __future__ import annotations
 
+import functools
+import json
 import statistics
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Literal
 
@@ -109,7 +112,8 @@ class StageSpec:
         Optional ``work(cfg) -> units``: how much the stage computes for ``cfg`` (e.g.
         simulated plant steps).
     seconds_per_unit
-        The cost of one work unit when no earlier artifact of the stage says better.
+        The cost of one work unit when no earlier artifact of the stage says better; None
+        (the default): the stage's entry in :data:`COSTS_FILE` (:func:`default_costs`).
     description
         One line for ``ilcirl status`` and the docs.
     mlflow_tables
@@ -127,7 +131,7 @@ class StageSpec:
     figures: Figures | None = None
     report: Report | None = None
     work: Work | None = None
-    seconds_per_unit: float = 0.0
+    seconds_per_unit: float | None = None
     description: str = ""
     mlflow_tables: tuple[str, ...] = ()
     track: Track | None = None
@@ -218,6 +222,17 @@ def load_upstream(
     )
 
 
+#: the default cost per work unit of each stage, measured by ``benchmarks/stage_costs.py``
+COSTS_FILE = Path(__file__).with_name("stage_costs.json")
+
+
+@functools.cache
+def default_costs() -> dict[str, float]:
+    """Seconds per work unit of each stage on the machine :data:`COSTS_FILE` names: the
+    estimate of a stage that has no earlier artifact in the store."""
+    return {k: float(v) for k, v in json.loads(COSTS_FILE.read_text())["seconds_per_unit"].items()}
+
+
 def estimate_seconds(
     spec: StageSpec, cfg: ExperimentConfig, store: ArtifactStore | ObjectStore
 ) -> tuple[float, str]:
@@ -225,7 +240,7 @@ def estimate_seconds(
 
     ``work(cfg)`` units times a cost per unit: the median of ``compute_seconds /
     work_units`` over the stage's earlier artifacts in ``store`` (they ran on this
-    machine), else the spec's default ``seconds_per_unit``.
+    machine), else the spec's ``seconds_per_unit`` (by default its :func:`default_costs`).
     """
     if spec.work is None:
         return 0.0, "no cost model"
@@ -239,4 +254,7 @@ def estimate_seconds(
     ]
     if rates:
         return units * statistics.median(rates), f"measured on {len(rates)} earlier artifact(s)"
-    return units * spec.seconds_per_unit, "default cost per unit"
+    rate = spec.seconds_per_unit
+    if rate is None:
+        rate = default_costs().get(spec.name, 0.0)
+    return units * rate, "default cost per unit"

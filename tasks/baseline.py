@@ -36,7 +36,6 @@ SPEC = StageSpec(
     compute=_compute,
     figures=_figures,
     work=baseline_steps,
-    seconds_per_unit=5e-3,
     description="plain PPO on the plant and the informer alone, same K, seeds and realizations",
 )
 

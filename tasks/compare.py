@@ -77,7 +77,6 @@ SPEC = StageSpec(
     figures=_figures,
     report=_report,
     work=_work,
-    seconds_per_unit=2e-4,
     description="comparison table IL-CIRL vs PPO vs informer alone (first, first 10, last 100)",
     mlflow_tables=("comparison",),
 )

@@ -56,7 +56,6 @@ SPEC = StageSpec(
     figures=_figures,
     report=_report,
     work=_work,
-    seconds_per_unit=6e-3,
     description="stage 5 per post-pretraining log-std: training and agent-alone errors",
 )
 

@@ -64,7 +64,6 @@ SPEC = StageSpec(
     figures=_figures,
     report=_report,
     work=_work,
-    seconds_per_unit=2e-3,
     description="KF-ILC convergence on the nonlinear plant vs each layer alone and open loop",
 )
 

@@ -53,7 +53,6 @@ SPEC = StageSpec(
     figures=_figures,
     report=_report,
     work=_work,
-    seconds_per_unit=2e-3,
     description="LTV model A(t), B_u(t), B_d(t), lifted matrices, validation errors",
 )
 

@@ -61,7 +61,6 @@ SPEC = StageSpec(
     compute=_compute,
     figures=_figures,
     work=online_steps,
-    seconds_per_unit=6e-3,
     description="online IL-CIRL: pretrained agent fused with the informer, K episodes (Eqs. 43-44)",
     track=_track,
 )

@@ -45,7 +45,6 @@ SPEC = StageSpec(
     figures=_figures,
     report=_report,
     work=pretrain_steps,
-    seconds_per_unit=8e-3,
     description="offline pretraining on the LTV model: Algorithm 1 and behaviour cloning",
 )
 

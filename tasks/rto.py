@@ -44,7 +44,6 @@ SPEC = StageSpec(
     figures=_figures,
     report=_report,
     work=_work,
-    seconds_per_unit=3e-3,
     description="economic optimal control (Eq. 56): nominal trajectory, solver status",
 )
 

@@ -466,6 +466,30 @@ def test_status_estimates_the_stages_to_compute(
     assert " h to compute" in lines["online"]  # 50000 episodes: hours, said before starting
 
 
+def test_plan_estimates_the_run_side_by_side(
+    data_dir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    """The plan adds up the stages' estimates and, with two processes, estimates the run
+    with the independent stages side by side: shorter than the sum, as long as the
+    schedule the stage pool follows."""
+    from flows.preflight import print_plan
+    from flows.registry import format_duration, plan, upstream_map
+    from tasks._pool import estimated_wall
+
+    cfg, stages = load_config(QUICK), load_stages(PIPELINE)
+    actions = plan(list(PIPELINE), upstream=upstream_map(stages))
+    monkeypatch.setenv("ILCIRL_WORKERS", "2")
+    rows = print_plan(stages, cfg, actions)
+    out = capsys.readouterr().out
+    secs = {r.name: r.seconds for r in rows}
+    wall = estimated_wall(list(PIPELINE), upstream_map(stages), secs, 2)
+    assert wall < sum(secs.values())
+    assert f"{format_duration(wall)} side by side in 2 processes" in out
+    monkeypatch.setenv("ILCIRL_WORKERS", "1")
+    print_plan(stages, cfg, actions)
+    assert "side by side" not in capsys.readouterr().out
+
+
 def test_run_summary_prints_the_parent_run_page_when_a_ui_is_known(
     data_dir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
 ) -> None:

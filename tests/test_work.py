@@ -96,6 +96,64 @@ def test_the_longest_chain_goes_first() -> None:
     assert sorted(paths, key=paths.get, reverse=True)[:2] == ["pretrain", "baseline"]
 
 
+def test_estimated_wall_on_one_process_is_the_sum_and_on_many_the_longest_chain() -> None:
+    """The plan's side-by-side estimate: one process runs the stages one after the other;
+    with a process for every stage the run lasts as long as its longest chain."""
+    from tasks._pool import estimated_wall
+
+    graph = _graph(PIPELINE)
+    seconds = {"rto": 3, "ltv": 1, "ilc_study": 2, "pretrain": 40, "online": 50}
+    seconds |= {"baseline": 55, "compare": 1}
+    names = list(PIPELINE)
+    assert estimated_wall(names, graph, seconds, 1) == sum(seconds.values())
+    assert estimated_wall(names, graph, seconds, 8) == 3 + 1 + 40 + 50 + 1
+    # two processes: pretrain and baseline start together (the two longest chains), then
+    # ilc_study when baseline is done, online after pretrain; compare after online
+    assert estimated_wall(names, graph, seconds, 2) == 3 + 1 + 40 + 50 + 1
+    # stages outside the plan count as done: online and compare alone
+    assert estimated_wall(["online", "compare"], graph, seconds, 2) == 51
+
+
+def test_estimated_wall_keeps_within_the_list_scheduling_bounds() -> None:
+    """On random graphs the schedule is never shorter than the longest chain or the work
+    per process, and never longer than Graham's bound for list scheduling:
+    ``work / m + (1 − 1/m) · longest chain``."""
+    import numpy as np
+
+    from tasks._pool import critical_paths, estimated_wall
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        n, m = int(rng.integers(1, 9)), int(rng.integers(1, 4))
+        names = [f"s{i}" for i in range(n)]
+        graph = {
+            names[i]: tuple(names[j] for j in range(i) if rng.random() < 0.3) for i in range(n)
+        }
+        secs = {s: float(rng.uniform(0.5, 10.0)) for s in names}
+        chain = max(critical_paths(names, graph, secs).values())
+        work = sum(secs.values())
+        wall = estimated_wall(names, graph, secs, m)
+        assert max(chain, work / m) - 1e-9 <= wall <= work / m + (1 - 1 / m) * chain + 1e-9
+
+
+def test_estimated_wall_names_stages_that_wait_on_each_other() -> None:
+    from tasks._pool import estimated_wall
+
+    with pytest.raises(ValueError, match="wait on each other"):
+        estimated_wall(["a", "b"], {"a": ("b",), "b": ("a",)}, {"a": 1, "b": 1}, 2)
+
+
+def test_every_stage_has_a_measured_default_cost() -> None:
+    """Without earlier artifacts a stage's estimate is its work times the cost per unit
+    ``benchmarks/stage_costs.py`` measured; every stage of the pipeline and the
+    exploration has one, positive."""
+    from tasks._stage import default_costs
+
+    costs = default_costs()
+    for name in (*PIPELINE, *EXPLORATION):
+        assert costs[name] > 0, name
+
+
 def test_critical_path_seconds_chain_the_cost_models(tmp_path) -> None:
     """Each stage's critical path is its own estimate plus the longest path after it, from
     the stages' cost models: what the pool and the sweep's Dask priorities rank by."""
