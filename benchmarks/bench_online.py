@@ -15,8 +15,13 @@ timed on its own, and each run is printed as its rollout time per step plus its 
 time per ``n_steps`` steps: the cost per step of a long run, PPO updates included, which is
 what the ratio compares. The raw per-step times are printed too.
 
-Run: ``.venv/bin/python benchmarks/bench_online.py [--episodes K] [--config configs/paper.yaml]
-[--set KEY=VALUE ...]``
+The host's speed drifts by tens of percent within a minute (the same pair of runs gave
+1.14× and 1.66× a minute apart on one machine), and the two runs of a pair follow each
+other, so ``--repeat N`` runs N pairs, every other pair with stage 5 first, and prints each
+pair's ratio, the median of the pairs' ratios and the ratio of the medians.
+
+Run: ``.venv/bin/python benchmarks/bench_online.py [--episodes K] [--repeat N]
+[--config configs/paper.yaml] [--set KEY=VALUE ...]``
 """
 
 from __future__ import annotations
@@ -166,10 +171,21 @@ def global_clip_per_minibatch(cfg: ExperimentConfig, repeat: int = 2000) -> floa
     return (time.perf_counter() - t0) / repeat
 
 
+def _print_run(name: str, run: Timing) -> None:
+    print(
+        f"  {name:18s}: {run.per_step() * 1e3:6.3f} ms per step as run ({run.steps} steps,"
+        f" {len(run.updates)} updates of {statistics.median(run.updates):.2f} s);"
+        f" rollout {run.rollout_per_step() * 1e3:.3f} ms per step"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=str(ROOT / "configs" / "paper.yaml"))
     parser.add_argument("--episodes", type=int, default=200, help="K (default 200)")
+    parser.add_argument(
+        "--repeat", type=int, default=1, help="pairs of runs, every other one stage 5 first"
+    )
     parser.add_argument(
         "--set",
         nargs="*",
@@ -178,6 +194,8 @@ def main() -> None:
         help="config overrides for both runs, e.g. online.shield=false",
     )
     args = parser.parse_args()
+    if args.repeat < 1:
+        parser.error(f"--repeat {args.repeat}: must be at least 1")
     overrides = [
         f"online.episodes={args.episodes}",
         "online.seeds=[0]",
@@ -186,39 +204,62 @@ def main() -> None:
         *args.set,
     ]
     cfg = load_config(args.config, overrides)
+    n = cfg.ppo.n_steps
     load0 = os.getloadavg()
+    print(f"machine load (1, 5, 15 min) before: {load0} on {os.cpu_count()} cores")
+    print(f"K = {args.episodes} episodes of {cfg.time.steps} steps, Table-2 PPO (n_steps {n})")
+    ratios, floors, fives = [], [], []
     with torch_threads(1):
-        floor = floor_run(cfg, args.episodes)
         rto = stages.run_rto(cfg).tables
         ltv = stages.run_ltv(cfg, rto).tables
-        stage5, total = stage5_run(cfg, args.episodes, rto, ltv)
+        for pair in range(args.repeat):
+            order = ("floor", "stage5") if pair % 2 == 0 else ("stage5", "floor")
+            runs: dict[str, Timing] = {}
+            for which in order:
+                if which == "floor":
+                    runs["floor"] = floor_run(cfg, args.episodes)
+                else:
+                    runs["stage5"], total = stage5_run(cfg, args.episodes, rto, ltv)
+            floor, stage5 = runs["floor"], runs["stage5"]
+            f, s5 = floor.long_run_per_step(n), stage5.long_run_per_step(n)
+            update = statistics.median(stage5.updates) / statistics.median(floor.updates)
+            print(f"pair {pair + 1} ({' first, '.join(order)} second):")
+            _print_run("trivial env + PPO", floor)
+            _print_run("stage 5 training", stage5)
+            print(
+                "  stage 5 with its evaluation, per step as run:"
+                f" {total / stage5.steps * 1e3:.3f} ms"
+            )
+            print(
+                f"  per step, one update every {n} steps: floor {f * 1e3:.3f},"
+                f" stage 5 {s5 * 1e3:.3f} ms"
+            )
+            print(f"  ratio stage 5 / floor: {s5 / f:.2f}x")
+            print(
+                f"    rollouts alone {stage5.rollout_per_step() / floor.rollout_per_step():.2f}x,"
+                f" an update alone {update:.2f}x,"
+                f" as run {stage5.per_step() / floor.per_step():.2f}x"
+            )
+            ratios.append(s5 / f)
+            floors.append(f)
+            fives.append(s5)
         env_alone = env_alone_per_step(cfg, args.episodes, rto, ltv)
         clip = global_clip_per_minibatch(cfg)
-    n = cfg.ppo.n_steps
-    print(f"machine load (1, 5, 15 min) before: {load0}, after: {os.getloadavg()}")
-    print(f"K = {args.episodes} episodes of {cfg.time.steps} steps, Table-2 PPO (n_steps {n})")
-    for name, run in (("trivial env + PPO", floor), ("stage 5 training", stage5)):
-        print(
-            f"{name:18s}: {run.per_step() * 1e3:6.3f} ms per step as run ({run.steps} steps,"
-            f" {len(run.updates)} updates of {statistics.median(run.updates):.2f} s);"
-            f" rollout {run.rollout_per_step() * 1e3:.3f} ms per step"
-        )
-    print(f"stage 5 with its evaluation, per step as run: {total / stage5.steps * 1e3:.3f} ms")
     print(f"stage 5's environment alone, per step: {env_alone * 1e3:.3f} ms (no PPO between)")
-    f, s5 = floor.long_run_per_step(n), stage5.long_run_per_step(n)
-    print(f"per step, one update every {n} steps: floor {f * 1e3:.3f}, stage 5 {s5 * 1e3:.3f} ms")
-    print(f"ratio stage 5 / floor                    : {s5 / f:8.2f}x")
-    update = statistics.median(stage5.updates) / statistics.median(floor.updates)
-    print(
-        f"  rollouts alone {stage5.rollout_per_step() / floor.rollout_per_step():.2f}x,"
-        f" an update alone {update:.2f}x,"
-        f" as run {stage5.per_step() / floor.per_step():.2f}x"
-    )
+    if args.repeat > 1:
+        print(
+            f"pairs' ratios {', '.join(f'{r:.2f}' for r in ratios)}x: median"
+            f" {statistics.median(ratios):.2f}x; ratio of the medians"
+            f" {statistics.median(fives) / statistics.median(floors):.2f}x"
+            f" ({statistics.median(fives) * 1e3:.3f} / {statistics.median(floors) * 1e3:.3f} ms)"
+        )
+    print(f"ratio stage 5 / floor                    : {statistics.median(ratios):8.2f}x")
     per_update = clip * cfg.ppo.n_epochs * (n // cfg.ppo.batch_size)
     print(
         f"SB3's global clip at inf (skipped in stage 5's update): {clip * 1e6:.1f} us per"
         f" minibatch, {per_update * 1e3:.1f} ms per update"
     )
+    print(f"machine load (1, 5, 15 min) after: {os.getloadavg()}")
 
 
 if __name__ == "__main__":
