@@ -385,10 +385,12 @@ def test_an_episode_that_completes_a_rollout_is_learnt_before_its_evaluation(
     and no step is taken after the K-th episode either way."""
     from stable_baselines3 import PPO
 
+    from ilcirl_core.rl.ppo import quiet_logger
     from ilcirl_core.rl.training import train_episodes
 
     env = _CountingEnv(5)
     agent = PPO("MlpPolicy", env, n_steps=10, batch_size=5, n_epochs=2, seed=0, device="cpu")
+    agent.set_logger(quiet_logger(0))  # SB3's default logger leaves a folder in /tmp
     seen: dict[int, int] = {}  # episodes done -> PPO updates done when on_episode ran
     cb = train_episodes(agent, K, 5, on_episode=lambda n: seen.update({n: agent._n_updates}))
     n_epochs = agent.n_epochs
