@@ -29,7 +29,7 @@ from ilcirl_core.config import ExperimentConfig, load_config
 from tasks._run import progress_mode
 from tasks._stage import default_store
 from tasks._work import seed_workers
-from tasks.prefect_server import check_api
+from tasks.prefect_server import check_api, last_start_seconds
 from tasks.settings import get_settings
 from tasks.store import StoreWriteError
 from tasks.tracking import Tracker
@@ -82,6 +82,20 @@ def preflight(
     return path, cfg
 
 
+def _start_note() -> str:
+    """What the plan's side-by-side estimate leaves out: the temporary Prefect server's
+    start (its last one on this machine, if known) and the report."""
+    if os.environ.get("PREFECT_API_URL", "").strip():
+        return " (the stages alone: the report adds to it)"
+    seconds = last_start_seconds()
+    if seconds is None:
+        return " (the stages alone: starting Prefect and the report add to it)"
+    return (
+        f", and {format_duration(seconds)} to start Prefect's temporary server (its last "
+        "start here)"
+    )
+
+
 def print_plan(
     stages: Sequence[Stage], cfg: ExperimentConfig, actions: dict[str, Action]
 ) -> list[PlanRow]:
@@ -108,10 +122,7 @@ def print_plan(
         if workers > 1:
             secs = {r.name: r.seconds for r in computing}
             wall = estimated_wall(names, upstream, secs, workers)
-            print(
-                f"  {format_duration(wall)} side by side in {workers} processes (the stages "
-                "alone: starting Prefect and the report add to it)"
-            )
+            print(f"  {format_duration(wall)} side by side in {workers} processes{_start_note()}")
     else:
         stored = sum(r.outcome == "store" for r in rows)
         skipped = len(rows) - stored

@@ -112,6 +112,7 @@ def start_temporary_server(
         cmd = [sys.executable, "-m", "uvicorn", "--app-dir", str(prefect.__module_path__.parent)]
         cmd += ["--factory", "prefect.server.api.server:create_app", "--host", "127.0.0.1"]
         cmd += ["--port", str(port), "--log-level", "error", "--lifespan", "on"]
+        launched = time.monotonic()
         server = Supervised(cmd, env=env)
         log.info("starting a temporary Prefect server on %s (it stops with this run)", url)
         if while_starting is not None:
@@ -125,6 +126,7 @@ def start_temporary_server(
         while time.monotonic() < end and server.running():
             with contextlib.suppress(PrefectApiError):
                 check_api(url, timeout_s=2)
+                record_start_seconds(time.monotonic() - launched)
                 return server, url
             time.sleep(0.2)
         code = server.stop()
@@ -134,6 +136,35 @@ def start_temporary_server(
             )
         log.info("temporary Prefect server exited with code %s; retrying", code)
     raise PrefectApiError("the temporary Prefect server could not be started (3 attempts)")
+
+
+def _start_seconds_file() -> Path:
+    """Where this machine keeps how long its last temporary Prefect server took to start."""
+    return get_settings().cache_dir / "prefect-start-seconds.txt"
+
+
+def record_start_seconds(seconds: float) -> None:
+    """Keep the seconds from a temporary server's launch to its first answer (the run
+    plan's estimate adds them); a failure to write only loses the number."""
+    path = _start_seconds_file()
+    part = path.with_name(f"{path.name}.{os.getpid()}.part")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        part.write_text(f"{seconds:.3f}\n")
+        os.replace(part, path)
+    except OSError as err:
+        log.debug("start time of the Prefect server not kept at %s: %s", path, err)
+        with contextlib.suppress(OSError):
+            part.unlink()
+
+
+def last_start_seconds() -> float | None:
+    """How long the last temporary Prefect server of this machine took to start, if known."""
+    try:
+        seconds = float(_start_seconds_file().read_text())
+    except (OSError, ValueError):
+        return None
+    return seconds if seconds >= 0 and seconds == seconds else None
 
 
 # ------------------------------------------------------- a fresh database, migrated once
