@@ -184,7 +184,10 @@ def main() -> None:
     parser.add_argument("--config", default=str(ROOT / "configs" / "paper.yaml"))
     parser.add_argument("--episodes", type=int, default=200, help="K (default 200)")
     parser.add_argument(
-        "--repeat", type=int, default=1, help="pairs of runs, every other one stage 5 first"
+        "--repeat",
+        type=int,
+        default=1,
+        help="pairs of runs (floor and stage 5); every other pair runs stage 5 first (default 1)",
     )
     parser.add_argument(
         "--set",

@@ -5,8 +5,10 @@ Before a stage has an artifact in the store, ``ilcirl run`` estimates its time a
 ``tasks/stage_costs.json``; afterwards it uses the costs measured on that machine's own
 artifacts. This script runs ``ilcirl run`` on an empty store (a temporary data folder of
 its own, stages side by side as a user runs them), or reads a given data folder's store
-with ``--data``, and prints for each stage its compute seconds, work units and cost per
-unit next to the current default. ``--write`` stores the measured costs (the median over
+with ``--data`` (the store of that data folder, whatever ``ILCIRL_*`` says), and prints
+for each stage its compute seconds, work units and cost per unit next to the current
+default (with ``--data``, the store should hold runs of one config: the medians mix
+whatever it holds). ``--write`` stores the measured costs (the median over
 the store's artifacts of each stage) as the new defaults, with the machine's reference
 workload (``bench_pipeline.py``'s), the commit and the date. The exploration stage's work
 is stage 5's steps once per log-std, so it gets stage 5's cost.
@@ -37,7 +39,8 @@ SAME_WORK = {"exploration": "online"}
 def measured_costs(data: Path) -> dict[str, tuple[float, float, float]]:
     """Per stage in ``data``'s store: median compute seconds, median work units and the
     median cost per unit over its artifacts."""
-    env = {**os.environ, "ILCIRL_DATA_DIR": str(data)}
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_"))}
+    env["ILCIRL_DATA_DIR"] = str(data)  # this folder's store, whatever else is configured
     code = (
         "import json; from tasks._stage import default_store; from flows.registry import "
         "PIPELINE; s = default_store(); print(json.dumps({st: [[m['compute_seconds'], "
@@ -58,10 +61,23 @@ def measured_costs(data: Path) -> dict[str, tuple[float, float, float]]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="configs/paper.yaml")
-    ap.add_argument("--data", type=Path, help="read this data folder's store instead of a run")
-    ap.add_argument("--write", action="store_true", help=f"store the costs in {COSTS.name}")
+    ap.add_argument(
+        "--config",
+        default="configs/paper.yaml",
+        help="the config of the cold run (default configs/paper.yaml, about 3-4 min on 2 "
+        "slow cores); not used with --data",
+    )
+    ap.add_argument(
+        "--data", type=Path, help="read this data folder's store (ILCIRL_DATA_DIR) instead"
+    )
+    ap.add_argument(
+        "--write", action="store_true", help=f"store the measured costs in tasks/{COSTS.name}"
+    )
     args = ap.parse_args()
+    if args.data is not None:
+        args.data = args.data.expanduser().resolve()
+        if not (args.data / "artifacts").is_dir():
+            ap.error(f"--data {args.data}: no artifact store in it (no artifacts/ folder)")
     print(f"machine load (1, 5, 15 min) before: {os.getloadavg()} on {os.cpu_count()} cores")
     ref = reference_seconds()
     print(f"reference workload before: {ref:.2f} s")
@@ -79,6 +95,8 @@ def main() -> None:
         was = old.get(stage, float("nan"))
         print(f"{stage:12s} {secs:10.2f} {units:9.0f} {rate:10.3e} {was:10.3e}")
     print(f"reference workload after: {reference_seconds():.2f} s")
+    if not rows:
+        sys.exit("no stage artifact with a cost in the store: nothing measured")
     if args.write:
         costs = {stage: float(f"{rate:.3g}") for stage, (_, _, rate) in rows.items()}
         costs |= {s: costs[o] for s, o in SAME_WORK.items() if o in costs and s not in costs}
@@ -95,7 +113,9 @@ def main() -> None:
             },
             "seconds_per_unit": {**old, **costs},
         }
-        COSTS.write_text(json.dumps(doc, indent=2) + "\n")
+        part = COSTS.with_name(f"{COSTS.name}.{os.getpid()}.part")
+        part.write_text(json.dumps(doc, indent=2) + "\n")
+        os.replace(part, COSTS)  # never a half-written file
         print(f"wrote {COSTS.relative_to(REPO)}")
 
 

@@ -82,17 +82,17 @@ def preflight(
     return path, cfg
 
 
-def _start_note() -> str:
-    """What the plan's side-by-side estimate leaves out: the temporary Prefect server's
-    start (its last one on this machine, if known) and the report."""
+def _start_line() -> str | None:
+    """The plan's line for the temporary Prefect server a computing run starts (None with a
+    configured ``PREFECT_API_URL``): as long as its last start on this machine took."""
     if os.environ.get("PREFECT_API_URL", "").strip():
-        return " (the stages alone: the report adds to it)"
+        return None
     seconds = last_start_seconds()
     if seconds is None:
-        return " (the stages alone: starting Prefect and the report add to it)"
+        return "  and the start of Prefect's temporary server (not timed on this machine yet)"
     return (
-        f", and {format_duration(seconds)} to start Prefect's temporary server (its last "
-        "start here)"
+        f"  and {format_duration(seconds)} to start Prefect's temporary server (its last start "
+        "on this machine)"
     )
 
 
@@ -112,8 +112,8 @@ def print_plan(
     if computing:
         top = max(computing, key=lambda r: r.seconds)
         print(
-            f"  {len(computing)} stage(s) to compute, {format_duration(total)} in total "
-            f"(longest: {top.name}, {format_duration(top.seconds)})"
+            f"  {len(computing)} stage(s) to compute: {format_duration(total)} of computation "
+            f"one after the other (longest: {top.name}, {format_duration(top.seconds)})"
         )
         from tasks._pool import estimated_wall, side_by_side
 
@@ -122,7 +122,10 @@ def print_plan(
         if workers > 1:
             secs = {r.name: r.seconds for r in computing}
             wall = estimated_wall(names, upstream, secs, workers)
-            print(f"  {format_duration(wall)} side by side in {workers} processes{_start_note()}")
+            print(f"  {format_duration(wall)} side by side in {workers} processes")
+        start = _start_line()
+        if start is not None:
+            print(start)
     else:
         stored = sum(r.outcome == "store" for r in rows)
         skipped = len(rows) - stored

@@ -422,7 +422,7 @@ def estimated_wall(
             waiting.remove(n)
             heapq.heappush(running, (now + float(seconds.get(n, 0.0)), n))
             free -= 1
-        if not running:  # nothing can start: a cycle or an unknown upstream (not a DAG)
+        if not running:  # nothing can start: the stages left wait on each other (a cycle)
             raise ValueError(f"stages {waiting} wait on each other")
         now, n = heapq.heappop(running)
         done.add(n)

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
+import math
 import statistics
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -41,6 +43,7 @@ if TYPE_CHECKING:
 Source = Literal["computed", "recomputed", "store"]
 
 _CONFIG_FIELDS = frozenset(ExperimentConfig.model_fields)
+log = logging.getLogger(__name__)
 
 
 def _frozen(mapping: Mapping[str, Mapping[str, object]]) -> Mapping[str, Mapping[str, object]]:
@@ -226,11 +229,28 @@ def load_upstream(
 COSTS_FILE = Path(__file__).with_name("stage_costs.json")
 
 
+#: earlier artifacts count for an estimate when their work is within this factor of it
+SIMILAR_WORK = 4.0
+
+
 @functools.cache
 def default_costs() -> dict[str, float]:
     """Seconds per work unit of each stage on the machine :data:`COSTS_FILE` names: the
-    estimate of a stage that has no earlier artifact in the store."""
-    return {k: float(v) for k, v in json.loads(COSTS_FILE.read_text())["seconds_per_unit"].items()}
+    estimate of a stage that has no earlier artifact in the store. An unreadable file or
+    entry only loses estimates (a warning says so), never a run."""
+    try:
+        raw = json.loads(COSTS_FILE.read_text())["seconds_per_unit"]
+        items = raw.items()
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+        log.warning("no default stage costs: %s is unreadable (%s)", COSTS_FILE, err)
+        return {}
+    costs = {}
+    for name, value in items:
+        if isinstance(value, int | float) and math.isfinite(value) and value >= 0:
+            costs[str(name)] = float(value)
+        else:
+            log.warning("no default cost for stage %s: %r in %s", name, value, COSTS_FILE)
+    return costs
 
 
 def estimate_seconds(
@@ -239,8 +259,10 @@ def estimate_seconds(
     """Estimated compute time of ``spec`` for ``cfg`` and what the estimate rests on.
 
     ``work(cfg)`` units times a cost per unit: the median of ``compute_seconds /
-    work_units`` over the stage's earlier artifacts in ``store`` (they ran on this
-    machine), else the spec's ``seconds_per_unit`` (by default its :func:`default_costs`).
+    work_units`` over the stage's earlier artifacts in ``store`` whose work was within
+    :data:`SIMILAR_WORK` times this one's (a stage's fixed costs weigh more in a small
+    run, so a quick run's cost per unit overstates a paper-scale one), else the spec's
+    ``seconds_per_unit`` (by default its :func:`default_costs`).
     """
     if spec.work is None:
         return 0.0, "no cost model"
@@ -251,10 +273,14 @@ def estimate_seconds(
         if isinstance(m.get("compute_seconds"), int | float)
         and isinstance(m.get("work_units"), int | float)
         and m["work_units"] > 0
+        and units / SIMILAR_WORK <= m["work_units"] <= units * SIMILAR_WORK
     ]
     if rates:
-        return units * statistics.median(rates), f"measured on {len(rates)} earlier artifact(s)"
+        n = len(rates)
+        return units * statistics.median(rates), f"measured on {n} earlier artifact(s) like it"
     rate = spec.seconds_per_unit
     if rate is None:
-        rate = default_costs().get(spec.name, 0.0)
+        rate = default_costs().get(spec.name)
+    if rate is None:
+        return 0.0, "no cost per unit known"
     return units * rate, "default cost per unit"

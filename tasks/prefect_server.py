@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 import logging
+import math
 import os
 import shutil
 import signal
@@ -164,7 +165,7 @@ def last_start_seconds() -> float | None:
         seconds = float(_start_seconds_file().read_text())
     except (OSError, ValueError):
         return None
-    return seconds if seconds >= 0 and seconds == seconds else None
+    return seconds if math.isfinite(seconds) and seconds >= 0 else None
 
 
 # ------------------------------------------------------- a fresh database, migrated once

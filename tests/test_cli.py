@@ -493,35 +493,39 @@ def test_plan_estimates_the_run_side_by_side(
 def test_the_plan_adds_the_last_start_of_prefects_server(
     data_dir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, tmp_path: Path
 ) -> None:
-    """The side-by-side estimate names what it leaves out: the temporary server's start,
-    as long as the last one on this machine took (kept in the cache folder), or that it
-    is unknown; with a configured Prefect API nothing starts."""
+    """A computing run's plan names the temporary server it starts: as long as the last
+    start on this machine took (kept in the cache folder), or that it is not timed yet;
+    whatever the processes; with a configured Prefect API nothing starts."""
     from flows.preflight import print_plan
     from flows.registry import plan, upstream_map
     from tasks.prefect_server import last_start_seconds, record_start_seconds
 
     monkeypatch.setenv("ILCIRL_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setenv("ILCIRL_WORKERS", "2")
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     cfg, stages = load_config(QUICK), load_stages(PIPELINE)
     actions = plan(list(PIPELINE), upstream=upstream_map(stages))
 
-    def side_line() -> str:
+    def start_lines() -> list[str]:
         print_plan(stages, cfg, actions)
-        (line,) = [ln for ln in capsys.readouterr().out.splitlines() if "side by side" in ln]
-        return line
+        return [ln for ln in capsys.readouterr().out.splitlines() if "Prefect's temporary" in ln]
 
     assert last_start_seconds() is None
-    assert "starting Prefect and the report add to it" in side_line()
+    assert start_lines() == [
+        "  and the start of Prefect's temporary server (not timed on this machine yet)"
+    ]
     record_start_seconds(17.4)
     assert last_start_seconds() == 17.4
-    assert side_line().endswith(
-        ", and ≈ 17 s to start Prefect's temporary server (its last start here)"
-    )
-    (tmp_path / "cache" / "prefect-start-seconds.txt").write_text("garbled")
-    assert last_start_seconds() is None
+    for workers in ("1", "2"):
+        monkeypatch.setenv("ILCIRL_WORKERS", workers)
+        expected = (
+            "  and ≈ 17 s to start Prefect's temporary server (its last start on this machine)"
+        )
+        assert start_lines() == [expected]
+    for garbled in ("garbled", "inf", "-3"):
+        (tmp_path / "cache" / "prefect-start-seconds.txt").write_text(garbled)
+        assert last_start_seconds() is None
     monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:1/api")
-    assert side_line().endswith("(the stages alone: the report adds to it)")
+    assert start_lines() == []
 
 
 def test_run_summary_prints_the_parent_run_page_when_a_ui_is_known(

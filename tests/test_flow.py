@@ -226,7 +226,7 @@ def test_side_by_side_equals_one_after_the_other_and_a_warm_run_needs_no_prefect
     # the first run kept its server's start time on this machine; the second's plan adds it
     started = float((tmp_path / "cache" / "prefect-start-seconds.txt").read_text())
     assert 0 < started < 600
-    assert "to start Prefect's temporary server (its last start here)" in logs["2"]
+    assert "to start Prefect's temporary server (its last start on this machine)" in logs["2"]
     # the second fresh data folder's Prefect database: a copy of the one the first migrated
     # and kept as this machine's template (intact, its SHA-256 beside it), with the same
     # block types for its server to serve

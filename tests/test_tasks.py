@@ -239,12 +239,49 @@ def test_estimate_uses_the_cost_measured_on_earlier_artifacts(tmp_path: Path) ->
     seconds, basis = estimate_seconds(spec, cfg, store)
     assert (seconds, basis) == (50.0, "default cost per unit")
     out = StageOutput(tables={"t": pd.DataFrame({"x": [1.0]})})
-    for i, (secs, units) in enumerate([(10.0, 10.0), (30.0, 10.0), (4.0, 2.0)]):
+    # three runs of a similar size (within 4x of 100 units) and one far smaller, whose
+    # fixed costs make its cost per unit no guide to this one
+    runs = [(100.0, 100.0), (90.0, 30.0), (800.0, 400.0), (50.0, 10.0)]
+    for i, (secs, units) in enumerate(runs):
         extra = {"compute_seconds": secs, "work_units": units}
         store.write("costly", f"{i}" * 64, out, version=1, config={}, upstream={}, extra=extra)
     seconds, basis = estimate_seconds(spec, cfg, store)
     assert seconds == pytest.approx(100 * 2.0)  # median of 1, 3 and 2 s per unit
-    assert basis == "measured on 3 earlier artifact(s)"
+    assert basis == "measured on 3 earlier artifact(s) like it"
+    # a run 10x larger than any of them has none like it: the default again
+    big = load_config(QUICK, ["online.episodes=5000"])
+    assert estimate_seconds(spec, big, store) == (2500.0, "default cost per unit")
+
+
+def test_a_broken_costs_file_loses_estimates_not_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """An unreadable ``stage_costs.json``, or an entry that is no cost, gives no default
+    (said in a warning and in the estimate's basis) instead of failing the plan."""
+    import tasks._stage as stage_mod
+
+    spec = StageSpec(
+        name="costly", version=1, reads=("online",), compute=_boom, work=lambda c: 100.0
+    )
+    cfg, store = load_config(QUICK), ArtifactStore(tmp_path / "store")
+    bad = tmp_path / "costs.json"
+    monkeypatch.setattr(stage_mod, "COSTS_FILE", bad)
+    for text in ("{not json", '{"other": {}}', '{"seconds_per_unit": [1, 2]}', None):
+        stage_mod.default_costs.cache_clear()
+        if text is None:
+            bad.unlink()
+        else:
+            bad.write_text(text)
+        with caplog.at_level("WARNING", logger="tasks._stage"):
+            assert stage_mod.estimate_seconds(spec, cfg, store) == (0.0, "no cost per unit known")
+        assert "costs.json is unreadable" in caplog.text
+        caplog.clear()
+    for value in ('"fast"', "null", "-1.0", "1e400"):
+        stage_mod.default_costs.cache_clear()
+        bad.write_text(f'{{"seconds_per_unit": {{"costly": {value}, "other": 0.5}}}}')
+        assert stage_mod.estimate_seconds(spec, cfg, store) == (0.0, "no cost per unit known")
+        assert stage_mod.default_costs() == {"other": 0.5}
+    stage_mod.default_costs.cache_clear()
 
 
 @pytest.mark.parametrize("preset", [None, "sqlite:////elsewhere/mlflow.db"])
