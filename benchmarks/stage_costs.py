@@ -37,21 +37,16 @@ SAME_WORK = {"exploration": "online"}
 
 
 def measured_costs(data: Path) -> dict[str, tuple[float, float, float]]:
-    """Per stage in ``data``'s store: median compute seconds, median work units and the
-    median cost per unit over its artifacts."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("ILCIRL_", "PREFECT_"))}
-    env["ILCIRL_DATA_DIR"] = str(data)  # this folder's store, whatever else is configured
-    code = (
-        "import json; from tasks._stage import default_store; from flows.registry import "
-        "PIPELINE; s = default_store(); print(json.dumps({st: [[m['compute_seconds'], "
-        "m['work_units']] for m in s.history(st) if m.get('work_units')] "
-        "for st in (*PIPELINE, 'exploration')}))"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], env=env, cwd=REPO, capture_output=True, text=True, check=True
-    )
+    """Per stage in ``data``'s artifact store: median compute seconds, median work units and
+    the median cost per unit over its artifacts."""
+    from flows.registry import PIPELINE
+    from tasks.store import ArtifactStore
+
+    store = ArtifactStore(data / "artifacts")  # this folder's store, whatever is configured
     rows = {}
-    for stage, pairs in json.loads(out.stdout).items():
+    for stage in (*PIPELINE, *SAME_WORK):
+        found = [(m.get("compute_seconds"), m.get("work_units")) for m in store.history(stage)]
+        pairs = [(secs, units) for secs, units in found if secs is not None and units]
         if pairs:
             secs, units = zip(*pairs, strict=True)
             rate = statistics.median(s / u for s, u in pairs)

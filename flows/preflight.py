@@ -30,7 +30,7 @@ from tasks._run import progress_mode
 from tasks._stage import default_store
 from tasks._work import seed_workers
 from tasks.prefect_server import check_api, last_start_seconds
-from tasks.settings import get_settings
+from tasks.settings import configured_prefect_api, get_settings
 from tasks.store import StoreWriteError
 from tasks.tracking import Tracker
 
@@ -73,7 +73,7 @@ def preflight(
     default_store().check_writable()
     _check_folder(s.prefect_home, "Prefect home", "ILCIRL_PREFECT_HOME")
     _check_folder(s.locks_dir, "lock folder", "ILCIRL_DATA_DIR")
-    url = os.environ.get("PREFECT_API_URL", "").strip()
+    url = configured_prefect_api()
     if url:
         check_api(url)
     if track:
@@ -85,7 +85,7 @@ def preflight(
 def _start_line() -> str | None:
     """The plan's line for the temporary Prefect server a computing run starts (None with a
     configured ``PREFECT_API_URL``): as long as its last start on this machine took."""
-    if os.environ.get("PREFECT_API_URL", "").strip():
+    if configured_prefect_api():
         return None
     seconds = last_start_seconds()
     if seconds is None:

@@ -12,11 +12,10 @@ a scheduler on this machine (a loopback address) needs none of it.
 from __future__ import annotations
 
 import ipaddress
-import os
 import socket
 from urllib.parse import urlsplit
 
-from tasks.settings import Settings
+from tasks.settings import Settings, configured_prefect_api
 
 LOOPBACK_NAMES = ("localhost", "localhost.localdomain", "ip6-localhost")
 
@@ -94,7 +93,7 @@ def remote_problems(address: str, settings: Settings, track: bool = True) -> lis
         return []
     problems = []
     where = f"--address {address}"
-    api = os.environ.get("PREFECT_API_URL", "").strip()
+    api = configured_prefect_api()
     if not api:
         problems.append(
             f"{where}: PREFECT_API_URL is not set, so this sweep would start a temporary "

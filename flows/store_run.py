@@ -12,7 +12,6 @@ waiting to be marked crashed, the flow runs as always.
 from __future__ import annotations
 
 import logging
-import os
 import sqlite3
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -131,9 +130,9 @@ def prefect_unneeded() -> bool:
     """Whether work that computes nothing may go without Prefect: no Prefect server is
     configured, and no flow run of the temporary server's database waits to be marked
     crashed."""
-    from tasks.settings import get_settings
+    from tasks.settings import configured_prefect_api, get_settings
 
-    return not os.environ.get("PREFECT_API_URL", "").strip() and not flow_runs_marked_running(
+    return not configured_prefect_api() and not flow_runs_marked_running(
         get_settings().prefect_home
     )
 

@@ -35,7 +35,7 @@ from typing import Any
 
 from tasks import _locks
 from tasks._supervise import Supervised, process_running, stop_children
-from tasks.settings import get_settings
+from tasks.settings import configured_prefect_api, get_settings
 
 log = logging.getLogger("ilcirl.prefect")
 
@@ -367,7 +367,7 @@ def prefect_api(
     import prefect
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
-    configured = os.environ.get("PREFECT_API_URL", "").strip()
+    configured = configured_prefect_api()
     if configured:
         if while_starting is not None:
             while_starting()

@@ -208,8 +208,14 @@ class Services:
     def current(cls, settings: Settings | None = None) -> Services:
         """The services of this process (its settings and its ``PREFECT_API_URL``)."""
         s = settings or get_settings()
-        api = os.environ.get("PREFECT_API_URL", "").strip() or None
+        api = configured_prefect_api() or None
         return cls(store_url=s.store_url, tracking_uri=s.mlflow_tracking_uri, prefect_api_url=api)
+
+
+def configured_prefect_api() -> str:
+    """The ``PREFECT_API_URL`` this process was given, stripped; ``""`` for none (a run then
+    starts a temporary local server)."""
+    return os.environ.get("PREFECT_API_URL", "").strip()
 
 
 def get_settings() -> Settings:
