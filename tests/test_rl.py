@@ -227,6 +227,44 @@ def test_group_clipping_is_per_group():
     assert float(c.grad.norm()) == pytest.approx(0.5, rel=1e-5)
 
 
+def _trained(cfg, foreach: bool, monkeypatch) -> tuple[list[th.Tensor], dict]:
+    monkeypatch.setattr(ppo.GroupClippedAdam, "foreach", foreach)
+    m = ppo.make_ppo(cfg, TrackEnv(), seed=4)
+    m.learn(240)  # three updates of two minibatches each, both groups clipped
+    return [p.detach().clone() for p in m.policy.parameters()], m.policy.optimizer.state_dict()
+
+
+def test_adam_in_its_foreach_form_trains_as_the_per_tensor_loop_bit_for_bit(cfg, monkeypatch):
+    """The stages' optimizer steps in torch's foreach form; torch's loop is the reference."""
+    loop, loop_state = _trained(cfg, False, monkeypatch)
+    fe, fe_state = _trained(cfg, True, monkeypatch)
+    initial = list(ppo.make_ppo(cfg, TrackEnv(), seed=4).policy.parameters())
+    assert not any(th.equal(a, b) for a, b in zip(loop, initial, strict=True))  # every one moved
+    assert all(th.equal(a, b) for a, b in zip(loop, fe, strict=True))
+    assert fe_state["param_groups"] == loop_state["param_groups"]  # a saved agent unchanged
+    assert [g["foreach"] for g in fe_state["param_groups"]] == [None, None]
+    for s_loop, s_fe in zip(loop_state["state"].values(), fe_state["state"].values(), strict=True):
+        assert all(th.equal(s_loop[k], s_fe[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+
+
+def test_behaviour_cloning_in_adams_foreach_form_equals_the_loop_bit_for_bit(cfg):
+    rng = np.random.default_rng(5)
+    obs = rng.normal(size=(120, 4)).astype(np.float32)
+    u = rng.uniform(0.0, 10.0, 120)
+    found = []
+    for foreach in (False, True):
+        m = ppo.make_ppo(cfg, TrackEnv(), seed=5)
+        res = behaviour_clone(
+            m, obs, u, cfg.pretrain, batch_size=40, seed=5, u_lb=0.0, u_ub=10.0, foreach=foreach
+        )
+        found.append(([p.detach().clone() for p in m.policy.parameters()], res.loss))
+    (p_loop, loss_loop), (p_fe, loss_fe) = found
+    assert loss_fe == loss_loop and len(loss_fe) == cfg.pretrain.bc_epochs
+    assert all(th.equal(a, b) for a, b in zip(p_loop, p_fe, strict=True))
+    initial = list(ppo.make_ppo(cfg, TrackEnv(), seed=5).policy.parameters())
+    assert not all(th.equal(a, b) for a, b in zip(p_loop, initial, strict=True))  # it learnt
+
+
 def test_the_policy_switches_its_modules_mode_only_when_it_changes(cfg, monkeypatch):
     pol = ppo.make_ppo(cfg, TrackEnv(), seed=0).policy
     pol.set_training_mode(True)

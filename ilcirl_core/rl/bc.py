@@ -56,6 +56,7 @@ def behaviour_clone(  # long: its numpydoc docstring
     u_lb: Any,
     u_ub: Any,
     log_std: float | None = None,
+    foreach: bool = True,
 ) -> BCResult:
     """Fit the policy mean to the informer's inputs by mean-squared error.
 
@@ -77,13 +78,17 @@ def behaviour_clone(  # long: its numpydoc docstring
         Input bounds of the raw scaling.
     log_std
         Log-std to set afterwards (None: leave it).
+    foreach
+        Adam's step in torch's ``foreach`` form (one call per operation over all tensors)
+        or, False, in the per-tensor loop torch picks on a CPU: the same numbers, bit for
+        bit, the first in fewer Python calls (``benchmarks/bench_update.py`` times both).
     """
     policy = model.policy
     X = th.as_tensor(np.asarray(obs, np.float32))
     raw = raw_from_input(np.asarray(u_ilc, float).reshape(len(X), -1), u_lb, u_ub)
     Y = th.as_tensor(raw.astype(np.float32))
     params = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
-    opt = th.optim.Adam(params, lr=pcfg.bc_lr)
+    opt = th.optim.Adam(params, lr=pcfg.bc_lr, foreach=foreach)
     gen = th.Generator().manual_seed(int(seed))
     n = X.shape[0]
     res = BCResult(samples=int(n))

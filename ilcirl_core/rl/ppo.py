@@ -55,15 +55,32 @@ def as_policy(agent: BaseAlgorithm | Callable[[np.ndarray], Any]) -> Policy:
 
 
 class GroupClippedAdam(th.optim.Adam):
-    """Adam that clips the gradient norm of each parameter group to its ``max_grad_norm``."""
+    """Adam that clips the gradient norm of each parameter group to its ``max_grad_norm``.
+
+    Each step runs in torch's ``foreach`` form (one call per operation over all of a group's
+    tensors) instead of the per-tensor loop torch picks on a CPU: the same operations on the
+    same numbers, bit for bit (a test compares the two), in far fewer Python calls, about a
+    tenth of a PPO update here (``benchmarks/bench_update.py``). The groups keep the
+    ``foreach`` value they were given, so a saved agent's optimizer state is what it was.
+    """
+
+    #: step in torch's ``foreach`` form (False: its per-tensor loop, the benchmark's alternative)
+    foreach: bool = True
 
     def step(self, closure: Callable[[], float] | None = None) -> Any:
-        """Clip per group, then take the Adam step."""
+        """Clip per group, then take the Adam step (``foreach`` form)."""
         for group in self.param_groups:
             limit = group.get("max_grad_norm")
             if limit is not None and np.isfinite(limit):
                 th.nn.utils.clip_grad_norm_(group["params"], limit)
-        return super().step(closure)
+        given = [group["foreach"] for group in self.param_groups]
+        for group in self.param_groups:
+            group["foreach"] = self.foreach
+        try:
+            return super().step(closure)
+        finally:
+            for group, value in zip(self.param_groups, given, strict=True):
+                group["foreach"] = value
 
 
 class TwoGroupPolicy(ActorCriticPolicy):
