@@ -224,7 +224,9 @@ def cmd_explore(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    """``ilcirl status``: per stage, key, store state and estimate; runs nothing."""
+    """``ilcirl status``: per stage, key, store state and estimate, and what a run would
+    take (as its plan says); runs nothing."""
+    from flows.preflight import estimate_lines
     from flows.registry import format_duration, load_stages, plan, preview, resolve_config_path
     from ilcirl_core.config import load_config
     from tasks._stage import default_store
@@ -247,6 +249,10 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(f"{r.name:<12}{r.key[:12]:<15}{state:<10}{created:<27}{detail}")
         if found.status == "corrupt":
             print(f"{'':<12}corrupt: {found.reason} (the next run recomputes it)")
+    lines = estimate_lines(stages, rows)
+    if lines:
+        print("a run of this config now:")
+        print("\n".join(lines))
     return 0
 
 

@@ -96,6 +96,32 @@ def _start_line() -> str | None:
     )
 
 
+def estimate_lines(stages: Sequence[Stage], rows: Sequence[PlanRow]) -> list[str]:
+    """The lines that add up a plan's stages to compute: their computation one after the
+    other, side by side in the run's processes (when more than one), and the temporary
+    Prefect server's start; none when nothing is to compute."""
+    computing = [r for r in rows if r.outcome in ("compute", "recompute")]
+    if not computing:
+        return []
+    total = sum(r.seconds for r in computing)
+    top = max(computing, key=lambda r: r.seconds)
+    lines = [
+        f"  {len(computing)} stage(s) to compute: {format_duration(total)} of computation "
+        f"one after the other (longest: {top.name}, {format_duration(top.seconds)})"
+    ]
+    from tasks._pool import estimated_wall, side_by_side
+
+    names, upstream = [r.name for r in computing], upstream_map(stages)
+    _, workers = side_by_side(names, upstream)
+    if workers > 1:
+        wall = estimated_wall(names, upstream, {r.name: r.seconds for r in computing}, workers)
+        lines.append(f"  {format_duration(wall)} side by side in {workers} processes")
+    start = _start_line()
+    if start is not None:
+        lines.append(start)
+    return lines
+
+
 def print_plan(
     stages: Sequence[Stage], cfg: ExperimentConfig, actions: dict[str, Action]
 ) -> list[PlanRow]:
@@ -107,26 +133,10 @@ def print_plan(
         if r.outcome == "skip":
             when = ""
         print(f"  {r.name:<12}{r.outcome:<10}{r.key[:12]:<14}{when}".rstrip())
-    total = sum(r.seconds for r in rows)
-    computing = [r for r in rows if r.outcome in ("compute", "recompute")]
-    if computing:
-        top = max(computing, key=lambda r: r.seconds)
-        print(
-            f"  {len(computing)} stage(s) to compute: {format_duration(total)} of computation "
-            f"one after the other (longest: {top.name}, {format_duration(top.seconds)})"
-        )
-        from tasks._pool import estimated_wall, side_by_side
-
-        names, upstream = [r.name for r in computing], upstream_map(stages)
-        _, workers = side_by_side(names, upstream)
-        if workers > 1:
-            secs = {r.name: r.seconds for r in computing}
-            wall = estimated_wall(names, upstream, secs, workers)
-            print(f"  {format_duration(wall)} side by side in {workers} processes")
-        start = _start_line()
-        if start is not None:
-            print(start)
-    else:
+    lines = estimate_lines(stages, rows)
+    for line in lines:
+        print(line)
+    if not lines:
         stored = sum(r.outcome == "store" for r in rows)
         skipped = len(rows) - stored
         if skipped:

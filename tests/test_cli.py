@@ -461,9 +461,39 @@ def test_status_estimates_the_stages_to_compute(
     data_dir: Path, capsys: pytest.CaptureFixture
 ) -> None:
     assert main(["status", "--config", str(QUICK), "--set", "online.episodes=50000"]) == 0
-    lines = {ln.split()[0]: ln for ln in capsys.readouterr().out.splitlines()[2:] if ln.strip()}
+    out = capsys.readouterr().out
+    lines = {ln.split()[0]: ln for ln in out.splitlines()[2:] if ln.strip()}
     assert "missing" in lines["online"] and "to compute" in lines["online"]
     assert " h to compute" in lines["online"]  # 50000 episodes: hours, said before starting
+    # and what the whole run would take, in the words of the run's own plan
+    from flows.preflight import print_plan
+    from flows.registry import plan, upstream_map
+
+    totals = out.split("a run of this config now:\n")[1].splitlines()
+    assert totals[0].startswith(f"  {len(PIPELINE)} stage(s) to compute: ≈ ")
+    assert " h of computation one after the other (longest: online" in totals[0]
+    stages = load_stages(PIPELINE)
+    cfg = load_config(QUICK, ["online.episodes=50000"])
+    print_plan(stages, cfg, plan(list(PIPELINE), upstream=upstream_map(stages)))
+    assert capsys.readouterr().out.splitlines()[-len(totals) :] == totals
+
+
+def test_status_of_a_stored_run_adds_nothing_up(
+    data_dir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    from flows.preflight import estimate_lines
+    from flows.registry import PlanRow
+
+    stages = load_stages(PIPELINE)
+    stored = [PlanRow(s, "k" * 16, "run", "store", 0.0, "") for s in PIPELINE]
+    assert estimate_lines(stages, stored) == []
+    monkeypatch.setenv("ILCIRL_WORKERS", "2")
+    monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:1/api")  # no server to start
+    one = [*stored[:-1], PlanRow("compare", "k" * 16, "run", "compute", 3.0, "")]
+    assert estimate_lines(stages, one) == [
+        "  1 stage(s) to compute: ≈ 3 s of computation one after the other"
+        " (longest: compare, ≈ 3 s)"
+    ]  # one stage: no side-by-side line
 
 
 def test_plan_estimates_the_run_side_by_side(
