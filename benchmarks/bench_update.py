@@ -89,8 +89,9 @@ def main() -> None:
         "--bc-batches", type=int, default=200, help="informer batches of BC pairs (default 200)"
     )
     args = parser.parse_args()
-    if args.repeat < 1:
-        parser.error(f"--repeat {args.repeat}: must be at least 1")
+    for flag, value in (("--repeat", args.repeat), ("--bc-batches", args.bc_batches)):
+        if value < 1:
+            parser.error(f"{flag} {value}: must be at least 1")
     cfg = load_config(args.config)
     print(f"machine load (1, 5, 15 min) before: {os.getloadavg()} on {os.cpu_count()} cores")
     with torch_threads(1):

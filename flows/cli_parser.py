@@ -84,7 +84,8 @@ def _add_run_commands(sub: Any) -> None:
         "status",
         help="show what is stored for a config, stage by stage",
         description="For each stage: its key for this config, whether a verified artifact "
-        "exists, and for a stage still to compute, its estimated time. Computes nothing.",
+        "exists, and for a stage still to compute, its estimated time; then what a run "
+        "would take, as its plan says. Computes nothing.",
     )
     _add_config_args(p)
 
