@@ -25,12 +25,13 @@ import time
 from pathlib import Path
 
 import torch as th
+from bench_online import timed_updates
 
 from ilcirl_core import stages
 from ilcirl_core.config import ExperimentConfig, load_config
 from ilcirl_core.rl import envs
 from ilcirl_core.rl.bc import behaviour_clone, collect_informer_pairs
-from ilcirl_core.rl.ppo import GroupClippedAdam, IlcirlPPO, make_ppo
+from ilcirl_core.rl.ppo import GroupClippedAdam, make_ppo
 from ilcirl_core.rl.threads import torch_threads, unchecked_distributions
 from ilcirl_core.stages.ltv import context
 
@@ -42,20 +43,12 @@ BC_EPOCHS = 3
 def ppo_updates(cfg: ExperimentConfig, env_args: tuple, foreach: bool) -> tuple[float, list]:
     """Median seconds of a PPO update, and the parameters after ``UPDATES`` of them."""
     agent = make_ppo(cfg, envs.PretrainEnv(*env_args, seed=0), seed=0)
-    times: list[float] = []
-    train = IlcirlPPO.train
-
-    def timed(self: IlcirlPPO) -> None:
-        t0 = time.perf_counter()
-        train(self)
-        times.append(time.perf_counter() - t0)
-
-    GroupClippedAdam.foreach, IlcirlPPO.train = foreach, timed  # type: ignore[method-assign]
+    given, GroupClippedAdam.foreach = GroupClippedAdam.foreach, foreach
     try:
-        with unchecked_distributions():
+        with timed_updates() as times, unchecked_distributions():
             agent.learn(total_timesteps=UPDATES * cfg.ppo.n_steps)
     finally:
-        GroupClippedAdam.foreach, IlcirlPPO.train = True, train  # type: ignore[method-assign]
+        GroupClippedAdam.foreach = given
     return statistics.median(times), [p.detach().clone() for p in agent.policy.parameters()]
 
 

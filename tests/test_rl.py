@@ -227,17 +227,33 @@ def test_group_clipping_is_per_group():
     assert float(c.grad.norm()) == pytest.approx(0.5, rel=1e-5)
 
 
-def _trained(cfg, foreach: bool, monkeypatch) -> tuple[list[th.Tensor], dict]:
+def _adam_forms_used(monkeypatch) -> list[str]:
+    """The names of torch's Adam implementations each later step runs ("loop", "foreach")."""
+    import torch.optim.adam as adam
+
+    used: list[str] = []
+    for name, form in (("_single_tensor_adam", "loop"), ("_multi_tensor_adam", "foreach")):
+        fn = getattr(adam, name)
+        monkeypatch.setattr(
+            adam, name, lambda *a, _f=fn, _n=form, **k: used.append(_n) or _f(*a, **k)
+        )
+    return used
+
+
+def _trained(cfg, foreach: bool, monkeypatch) -> tuple[list[th.Tensor], dict, set[str]]:
     monkeypatch.setattr(ppo.GroupClippedAdam, "foreach", foreach)
+    used = _adam_forms_used(monkeypatch)
     m = ppo.make_ppo(cfg, TrackEnv(), seed=4)
     m.learn(240)  # three updates of two minibatches each, both groups clipped
-    return [p.detach().clone() for p in m.policy.parameters()], m.policy.optimizer.state_dict()
+    state = m.policy.optimizer.state_dict()
+    return [p.detach().clone() for p in m.policy.parameters()], state, set(used)
 
 
 def test_adam_in_its_foreach_form_trains_as_the_per_tensor_loop_bit_for_bit(cfg, monkeypatch):
     """The stages' optimizer steps in torch's foreach form; torch's loop is the reference."""
-    loop, loop_state = _trained(cfg, False, monkeypatch)
-    fe, fe_state = _trained(cfg, True, monkeypatch)
+    loop, loop_state, loop_used = _trained(cfg, False, monkeypatch)
+    fe, fe_state, fe_used = _trained(cfg, True, monkeypatch)
+    assert (loop_used, fe_used) == ({"loop"}, {"foreach"})  # each run took the form it names
     initial = list(ppo.make_ppo(cfg, TrackEnv(), seed=4).policy.parameters())
     assert not any(th.equal(a, b) for a, b in zip(loop, initial, strict=True))  # every one moved
     assert all(th.equal(a, b) for a, b in zip(loop, fe, strict=True))
@@ -247,16 +263,19 @@ def test_adam_in_its_foreach_form_trains_as_the_per_tensor_loop_bit_for_bit(cfg,
         assert all(th.equal(s_loop[k], s_fe[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
 
 
-def test_behaviour_cloning_in_adams_foreach_form_equals_the_loop_bit_for_bit(cfg):
+def test_behaviour_cloning_in_adams_foreach_form_equals_the_loop_bit_for_bit(cfg, monkeypatch):
     rng = np.random.default_rng(5)
     obs = rng.normal(size=(120, 4)).astype(np.float32)
     u = rng.uniform(0.0, 10.0, 120)
     found = []
+    used = _adam_forms_used(monkeypatch)
     for foreach in (False, True):
         m = ppo.make_ppo(cfg, TrackEnv(), seed=5)
+        used.clear()
         res = behaviour_clone(
             m, obs, u, cfg.pretrain, batch_size=40, seed=5, u_lb=0.0, u_ub=10.0, foreach=foreach
         )
+        assert set(used) == {"foreach" if foreach else "loop"}
         found.append(([p.detach().clone() for p in m.policy.parameters()], res.loss))
     (p_loop, loss_loop), (p_fe, loss_fe) = found
     assert loss_fe == loss_loop and len(loss_fe) == cfg.pretrain.bc_epochs

@@ -59,8 +59,8 @@ class GroupClippedAdam(th.optim.Adam):
 
     Each step runs in torch's ``foreach`` form (one call per operation over all of a group's
     tensors) instead of the per-tensor loop torch picks on a CPU: the same operations on the
-    same numbers, bit for bit (a test compares the two), in far fewer Python calls, about a
-    tenth of a PPO update here (``benchmarks/bench_update.py``). The groups keep the
+    same numbers, bit for bit (a test compares the two), in far fewer Python calls: a few
+    percent of a PPO update (``benchmarks/bench_update.py`` times both). The groups keep the
     ``foreach`` value they were given, so a saved agent's optimizer state is what it was.
     """
 
