@@ -11,8 +11,8 @@ and an economic objective of the form of Eqs. 56-57:
 
 The RTO, the linearization, the simulator, the informer, the environments, the metrics and
 the figures all use this one object; nothing else knows a plant's states, units or numbers.
-A user's own batch process plugs in by writing a module under ``ilcirl_core/plants/`` with a
-config model and a builder, registered in :mod:`ilcirl_core.plant_registry`.
+A user's own batch process plugs in as a module of its own with a config model and a
+builder, registered in :mod:`ilcirl_core.plant_registry` (``docs/own_plant.md``).
 """
 
 from __future__ import annotations

@@ -18,6 +18,7 @@ from pydantic import BaseModel, ValidationError
 
 from ilcirl_core.config.experiment import ExperimentConfig
 from ilcirl_core.config.sections import ConfigError
+from ilcirl_core.plant_registry import PlantPluginError, check_plugin_plants
 
 #: the configs shipped with the repository (``configs/``), named when a path is missing
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
@@ -38,7 +39,11 @@ def _format_errors(err: ValidationError) -> str:
         if e["type"] == "union_tag_invalid":  # a section of several kinds (the plant's)
             ctx = e.get("ctx", {})
             loc, shown = f"{loc}.kind", f" = {ctx.get('tag')!r}"
-            msg = f"not a kind; the kinds are {ctx.get('expected_tags')}"
+            msg = (
+                f"not a kind; the kinds are {ctx.get('expected_tags')} (a plant of your "
+                "own: its module named in ILCIRL_PLANT_MODULES or by an entry point of group "
+                "'ilcirl.plants', docs/own_plant.md)"
+            )
         if e["type"] in ("tuple_type", "list_type") and not isinstance(value, dict | list | tuple):
             msg += f"; give a list, e.g. [{value}]"  # YAML's flow form, as in --set a.b=[1, 2]
         parent, model = _section_at(tuple(e["loc"])[:-1])
@@ -318,6 +323,10 @@ def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     ConfigError
         If the file is missing or malformed or any value is out of range.
     """
+    try:
+        check_plugin_plants()  # a plant module of the user's that did not load
+    except PlantPluginError as err:
+        raise ConfigError(str(err)) from None
     p = Path(path)
     if p.is_dir():
         raise ConfigError(f"config file {str(p)!r} is a directory; give a YAML file")

@@ -1,18 +1,24 @@
 """Plant implementations of the :class:`ilcirl_core.plant.BatchPlant` interface.
 
-Each module registers its plant (config model, builder, sweep scenarios) on import;
-:data:`PlantConfigs` is the union of their config models, discriminated by ``kind``.
+Each module registers its plant (config model, builder, sweep scenarios) on import. The
+built-in ones are imported here, then the plant modules of installed packages and of
+``ILCIRL_PLANT_MODULES`` (:func:`ilcirl_core.plant_registry.load_plugin_plants`);
+:data:`PlantConfigs` is the union of all their config models, discriminated by ``kind``.
 """
 
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, Union
 
 from pydantic import Discriminator, Tag
 
+from ilcirl_core.plant_registry import PlantConfig, load_plugin_plants, registered_configs
 from ilcirl_core.plants.batch_reactor import BatchReactorConfig, make_batch_reactor
 from ilcirl_core.plants.photo_production import PhotoProductionConfig, make_photo_production
 
 #: the kind a plant section without ``kind`` is read as (the paper's reactor)
 DEFAULT_KIND = "batch_reactor"
+
+#: the kinds the plant modules outside this package added
+PLUGIN_KINDS = load_plugin_plants()
 
 
 def _plant_kind(value: Any) -> str:
@@ -22,15 +28,18 @@ def _plant_kind(value: Any) -> str:
     return str(getattr(value, "kind", DEFAULT_KIND))
 
 
-#: the config models of the registered plants, a union discriminated by ``kind``
-PlantConfigs = Annotated[
-    Annotated[BatchReactorConfig, Tag("batch_reactor")]
-    | Annotated[PhotoProductionConfig, Tag("photo_production")],
-    Discriminator(_plant_kind),
-]
+if TYPE_CHECKING:
+    PlantConfigs = PlantConfig
+else:
+    #: the config models of the registered plants, a union discriminated by ``kind``
+    PlantConfigs = Annotated[
+        Union[tuple(Annotated[config, Tag(kind)] for kind, config in registered_configs())],  # noqa: UP007
+        Discriminator(_plant_kind),
+    ]
 
 __all__ = [
     "DEFAULT_KIND",
+    "PLUGIN_KINDS",
     "BatchReactorConfig",
     "PhotoProductionConfig",
     "PlantConfigs",

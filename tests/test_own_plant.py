@@ -1,0 +1,170 @@
+"""A plant of the user's own, in a module outside the package (``docs/examples/heated_tank.py``).
+
+The plant modules are imported when the config models are built, once per process, so every
+test that loads one runs a fresh interpreter.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ilcirl_core import plant_registry
+from ilcirl_core.plants.batch_reactor import BatchReactorConfig, make_batch_reactor
+from tests.cli_runs import ILCIRL, run_cli
+from tests.conftest import QUICK, REPO
+
+EXAMPLES = REPO / "docs" / "examples"
+TANK = EXAMPLES / "heated_tank.yaml"
+SHIPPED = sorted((REPO / "configs").glob("*.yaml"))
+
+#: prints the registered kinds, the plugin modules, the shipped configs' hashes and the
+#: tank config's plant model (if its kind is known)
+PROBE = """
+import json, sys
+from ilcirl_core.config import ConfigError, load_config
+from ilcirl_core.plant_registry import plant_kinds, plugin_modules
+out = {"kinds": plant_kinds(), "modules": plugin_modules(), "hashes": {}}
+for path in sys.argv[1:-1]:
+    out["hashes"][path] = load_config(path).config_hash()
+try:
+    out["tank"] = type(load_config(sys.argv[-1]).plant).__name__
+except ConfigError as err:
+    out["tank"] = str(err)
+print(json.dumps(out))
+"""
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("ILCIRL_PLANT_MODULES", "PYTHONPATH")}
+    return {**env, **extra}
+
+
+def _probe(env: dict[str, str]) -> dict:
+    res = subprocess.run(
+        [sys.executable, "-c", PROBE, *map(str, SHIPPED), str(TANK)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(res.stdout.splitlines()[-1])
+
+
+def test_a_module_named_in_the_variable_adds_its_kind_and_changes_no_shipped_config() -> None:
+    plain = _probe(_env())
+    with_tank = _probe(_env(PYTHONPATH=str(EXAMPLES), ILCIRL_PLANT_MODULES="heated_tank"))
+    assert "heated_tank" not in plain["kinds"]
+    assert "not a kind" in plain["tank"] and "ILCIRL_PLANT_MODULES" in plain["tank"]
+    assert set(with_tank["kinds"]) == {*plain["kinds"], "heated_tank"}
+    assert with_tank["tank"] == "HeatedTankConfig"
+    assert with_tank["modules"] == [["heated_tank", "ILCIRL_PLANT_MODULES"]]
+    # the union of the plants' models is built from the registry: the same keys as before
+    assert with_tank["hashes"] == plain["hashes"] and len(plain["hashes"]) == len(SHIPPED)
+
+
+def test_an_installed_packages_entry_point_adds_its_kind(tmp_path: Path) -> None:
+    dist = tmp_path / "heated_tank_plugin-1.0.dist-info"  # what pip install leaves
+    dist.mkdir()
+    (dist / "METADATA").write_text(
+        "Metadata-Version: 2.1\nName: heated-tank-plugin\nVersion: 1.0\n"
+    )
+    (dist / "entry_points.txt").write_text("[ilcirl.plants]\nheated_tank = heated_tank\n")
+    got = _probe(_env(PYTHONPATH=f"{tmp_path}{os.pathsep}{EXAMPLES}"))
+    assert "heated_tank" in got["kinds"] and got["tank"] == "HeatedTankConfig"
+    assert got["modules"] == [["heated_tank", "entry point 'heated_tank' of group 'ilcirl.plants'"]]
+
+
+BROKEN = {
+    "missing": ("nosuch_plant", None, "No module named 'nosuch_plant' (is its folder on"),
+    "silent": ("silent_plant", "x = 1\n", "registered no plant: it must call"),
+    "raising": ("raising_plant", "raise RuntimeError('bad constant')\n", "RuntimeError: bad"),
+    "clash": (
+        "clash_plant",
+        "from ilcirl_core.plant_registry import PlantConfig, register_plant\n"
+        "from typing import Literal\n"
+        "class Reactor(PlantConfig):\n"
+        "    kind: Literal['batch_reactor'] = 'batch_reactor'\n"
+        "register_plant('batch_reactor', Reactor, print)\n",
+        "'batch_reactor' is registered already, by ilcirl_core.plants.batch_reactor",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BROKEN))
+def test_a_plant_module_that_does_not_load_stops_a_run_in_one_line(
+    case: str, tmp_path: Path
+) -> None:
+    module, source, needle = BROKEN[case]
+    if source is not None:
+        (tmp_path / f"{module}.py").write_text(source)
+    data = tmp_path / "data"
+    env = _env(PYTHONPATH=str(tmp_path), ILCIRL_PLANT_MODULES=module, ILCIRL_DATA_DIR=str(data))
+    res = subprocess.run(
+        [str(ILCIRL), "run", "--config", str(QUICK)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    last = res.stderr.strip().splitlines()[-1]
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert last.startswith(f"ilcirl run: plant module '{module}' (ILCIRL_PLANT_MODULES)"), last
+    assert needle in last and "Traceback" not in res.stderr
+    assert not (data / "artifacts").exists()
+
+
+def test_register_plant_refuses_a_kind_its_model_does_not_declare_or_another_model_holds(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(plant_registry, "_PLANTS", dict(plant_registry._PLANTS))
+    with pytest.raises(ValueError, match=r"must declare kind: Literal\['tank'\] = 'tank'"):
+        plant_registry.register_plant("tank", BatchReactorConfig, make_batch_reactor)
+
+    class Other(BatchReactorConfig):
+        pass
+
+    with pytest.raises(ValueError, match=r"registered already, by ilcirl_core\.plants\.batch_r"):
+        plant_registry.register_plant("batch_reactor", Other, make_batch_reactor)
+    # the same model again (a module imported twice) is no clash
+    plant_registry.register_plant("batch_reactor", BatchReactorConfig, make_batch_reactor)
+
+
+@pytest.mark.slow
+def test_the_whole_pipeline_runs_on_the_example_plant_in_stage_processes(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    env = _env(
+        PYTHONPATH=str(EXAMPLES),
+        ILCIRL_PLANT_MODULES="heated_tank",
+        ILCIRL_DATA_DIR=str(data),
+        ILCIRL_WORKERS="2",  # the spawned stage processes load the plant module too
+    )
+    ran = run_cli(["run", "--config", str(TANK)], env, cwd=tmp_path)
+    assert ran.returncode == 0, ran.output[-3000:]
+    assert "computing in a stage process" in ran.output
+    from tasks.store import ArtifactStore
+
+    store = ArtifactStore(data / "artifacts")
+    manifests = {}
+    for stage in ("rto", "ltv", "ilc_study", "pretrain", "online", "baseline", "compare"):
+        (key,) = store.keys(stage)
+        found = store.lookup(stage, key)
+        assert found.status == "hit", stage
+        manifests[stage] = found.manifest
+    m = manifests["ilc_study"]["metrics"]
+    # the informer learns the colder hall: tracking far better than the open loop, no bound
+    # crossed, and the batch ends near its setpoint where the open loop falls short
+    assert m["hierarchical/mse_tracked_last4"] < 0.2 * m["open_loop/mse_tracked_last4"]
+    assert m["hierarchical/violations_last4"] == 0
+    assert abs(m["hierarchical/product_final_last4"] - 333.0) < 0.5
+    assert m["open_loop/product_final_last4"] < 332.0
+    figures = manifests["ilc_study"]["figures"]
+    assert {"ilc_T_3d", "ilc_Q_3d"} <= set(figures)  # the plant's own states and input
+    comparison = store.load_tables(manifests["compare"])["episodes"]
+    assert set(comparison["method"]) == {"ilcirl", "ppo", "informer"}
