@@ -153,6 +153,10 @@ def _run_flow(
     actions = plan(list(names), **flags, upstream=upstream_map(stages))
     rows = print_plan(stages, cfg, actions)
     check_upstream_stored(stages, rows, default_store())
+    if any(r.outcome in ("compute", "recompute") for r in rows):
+        from ilcirl_core.stages import check_plant
+
+        check_plant(cfg)  # a plant its builder cannot make fails here, before any compute
     if can_skip_prefect(rows):
         print("  (no temporary Prefect server: nothing runs; the record goes to MLflow)")
         Tracker().check()
@@ -251,6 +255,9 @@ def cmd_status(args: argparse.Namespace) -> int:
             print(f"{'':<12}corrupt: {found.reason} (the next run recomputes it)")
     lines = estimate_lines(stages, rows)
     if lines:
+        from ilcirl_core.stages import check_plant
+
+        check_plant(cfg)  # the run would stop on a plant its builder cannot make: say so
         print("a run of this config now:")
         print("\n".join(lines))
     return 0
@@ -308,6 +315,16 @@ def cmd_report(args: argparse.Namespace) -> int:
     """``ilcirl report RUN``: the HTML report from stored artifacts (nothing recomputed)."""
     from flows.report import build_report, names_a_config
 
+    if (args.run is None) == (args.config is None):
+        raise UsageError(
+            "give a pipeline run id or a config, as RUN or as --config, not both"
+            if args.run
+            else "give a pipeline run id (or prefix), or a config (RUN or --config)"
+        )
+    if args.config is not None:  # as the other commands resolve it (a missing file: said)
+        from flows.registry import resolve_config_path
+
+        args.run = str(resolve_config_path(args.config))
     if args.overrides and not names_a_config(args.run):
         raise UsageError(
             f"--set applies to a config file; {args.run!r} is taken as a pipeline run id, "

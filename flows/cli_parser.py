@@ -144,7 +144,14 @@ def _add_service_commands(sub: Any) -> None:
         "parent run id, or a unique prefix, as printed by `ilcirl run`) or of a config file, "
         "from the artifact store only: nothing is recomputed.",
     )
-    p.add_argument("run", help="MLflow pipeline run id (or prefix), or a config YAML path")
+    p.add_argument(
+        "run", nargs="?", help="MLflow pipeline run id (or prefix), or a config YAML path"
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        help="a config YAML path, as the other commands take it (instead of RUN)",
+    )
     _add_overrides(p, "overrides when RUN is a config")
     p.add_argument(
         "--out",

@@ -68,6 +68,10 @@ def branch_configs(
         for s in seeds:
             ov = [*overrides, *known[sc], f"seed={int(s)}", f"online.seeds=[{int(s)}]"]
             out.append(Branch(sc, int(s), load_config(path, ov)))
+    from ilcirl_core.stages import check_plant
+
+    for sc in scenarios:  # each scenario's plants (the seeds do not change them), first
+        check_plant(next(b.cfg for b in out if b.scenario == sc))
     return out
 
 

@@ -108,6 +108,31 @@ class PathConstraints:
     scale: FloatArray | None = None
     backoff: FloatArray | None = None
 
+    def __post_init__(self) -> None:
+        if self.h.n_in() != 1 or self.h.n_out() != 1:
+            raise ValueError(
+                f"path constraints {self.names}: h must map x -> h(x) (one input, one "
+                f"output), got {self.h.n_in()} inputs and {self.h.n_out()} outputs"
+            )
+        n_h = self.h.numel_out(0)
+        if len(self.names) != n_h:
+            raise ValueError(
+                f"path constraints: h has {n_h} rows but {len(self.names)} names {self.names}"
+            )
+        for fname in ("lb", "ub", "scale", "backoff"):
+            value = getattr(self, fname)
+            if value is not None and np.shape(value) != (n_h,):
+                raise ValueError(
+                    f"path constraints {self.names}: {fname} has shape {np.shape(value)}, "
+                    f"expected ({n_h},), one value per row of h"
+                )
+        if np.any(np.asarray(self.lb, float) > np.asarray(self.ub, float)):
+            raise ValueError(f"path constraints {self.names}: lb must not exceed ub")
+        if self.scale is not None and np.any(np.asarray(self.scale, float) <= 0):
+            raise ValueError(f"path constraints {self.names}: scale must be positive")
+        if self.backoff is not None and np.any(np.asarray(self.backoff, float) < 0):
+            raise ValueError(f"path constraints {self.names}: backoff must be >= 0")
+
     @property
     def scales(self) -> FloatArray:
         """:attr:`scale`, or ones."""
@@ -296,8 +321,18 @@ class BatchPlant:
             raise ValueError(f"plant {self.name!r}: obs_half_range must be positive")
         if np.any(np.asarray(self.u_lb) >= np.asarray(self.u_ub)):
             raise ValueError(f"plant {self.name!r}: u_lb must be below u_ub")
-        if self.rhs.n_in() != 3 or self.rhs.size1_out(0) != nx:
-            raise ValueError(f"plant {self.name!r}: rhs must map (x, u, d) -> xdot of size {nx}")
+        sizes = (nx, self.nu, self.nd)
+        if (
+            self.rhs.n_in() != 3
+            or tuple(self.rhs.numel_in(i) for i in range(3)) != sizes
+            or self.rhs.numel_out(0) != nx
+        ):
+            got = tuple(self.rhs.numel_in(i) for i in range(self.rhs.n_in()))
+            raise ValueError(
+                f"plant {self.name!r}: rhs must map (x, u, d) of sizes {sizes} (the state, "
+                f"input and disturbance names) -> xdot of size {nx}; it takes {got} -> "
+                f"{self.rhs.numel_out(0)}"
+            )
         if self.path is not None and self.path.h.size1_in(0) != nx:
             raise ValueError(f"plant {self.name!r}: path constraints must take x of size {nx}")
 

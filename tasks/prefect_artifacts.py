@@ -70,9 +70,16 @@ def publish_stage_artifacts(
     A markdown artifact ``<config>-<stage>-summary`` (:func:`stage_markdown`) and a link
     artifact ``<config>-<stage>-folder`` to the artifact's generation folder (``file://``, or
     the object store's ``s3://`` URL).
-    Outside a Prefect run, or if the API refuses them, nothing fails: a warning is logged.
+    Outside a Prefect run (a task's ``.fn`` called from a notebook or a test) there is no
+    run to attach them to, and nothing is published: creating one there would start a
+    temporary Prefect server of its own. If the API refuses them, nothing fails: a warning
+    is logged.
     """
     from prefect.artifacts import create_link_artifact, create_markdown_artifact
+    from prefect.context import FlowRunContext, TaskRunContext
+
+    if FlowRunContext.get() is None and TaskRunContext.get() is None:
+        return []
 
     stage = manifest["stage"]
     summary = artifact_key(config_name, stage, "summary")

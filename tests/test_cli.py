@@ -312,6 +312,9 @@ def test_bad_values_give_one_line_and_rc_2_before_anything_starts(
         (["sweep", "--seeds", "-1"], "seeds [-1]: a seed is an integer >= 0"),
         (["sweep", "--scenarios", "nope"], "ilcirl sweep: unknown scenario(s) ['nope']"),
         (["report", "0123abcd", "--set", "ilc.batches=3"], "--set applies to a config file"),
+        (["report"], "ilcirl report: give a pipeline run id (or prefix), or a config (RUN or"),
+        (["report", "0123abcd", "--config", str(QUICK)], "as RUN or as --config, not both"),
+        (["report", "--config", "nosuch.yaml"], "nosuch.yaml' does not exist (the configs shipped"),
     ],
 )
 def test_bad_command_arguments_give_one_line_before_anything_starts(

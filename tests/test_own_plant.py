@@ -168,3 +168,137 @@ def test_the_whole_pipeline_runs_on_the_example_plant_in_stage_processes(tmp_pat
     assert {"ilc_T_3d", "ilc_Q_3d"} <= set(figures)  # the plant's own states and input
     comparison = store.load_tables(manifests["compare"])["episodes"]
     assert set(comparison["method"]) == {"ilcirl", "ppo", "informer"}
+
+
+# ---------------------------------------------------------------- what only a built plant knows
+def _reactor():
+    return make_batch_reactor(BatchReactorConfig())
+
+
+def _h(n_rows: int, n_x: int = 4):
+    import casadi as ca
+
+    x = ca.SX.sym("x", n_x)
+    return ca.Function("h", [x], [ca.vertcat(*[x[i] for i in range(n_rows)])])
+
+
+def _path(**change):
+    import numpy as np
+
+    from ilcirl_core.plant import PathConstraints
+
+    fields = dict(h=_h(2), lb=np.zeros(2), ub=np.ones(2), names=("C_A", "C_B"))
+    return PathConstraints(**{**fields, **change})
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        ({"names": ("C_A",)}, "h has 2 rows but 1 names ('C_A',)"),
+        ({"lb": [0.0]}, "lb has shape (1,), expected (2,), one value per row of h"),
+        ({"ub": [1.0, 1.0, 1.0]}, "ub has shape (3,), expected (2,)"),
+        ({"scale": [1.0]}, "scale has shape (1,), expected (2,)"),
+        ({"scale": [1.0, 0.0]}, "scale must be positive"),
+        ({"backoff": [-1.0, 0.0]}, "backoff must be >= 0"),
+        ({"lb": [2.0, 0.0]}, "lb must not exceed ub"),
+    ],
+)
+def test_path_constraints_refuse_sizes_that_do_not_match_their_rows(
+    change: dict, needle: str
+) -> None:
+    _path()  # the unchanged rows are fine
+    with pytest.raises(ValueError) as err:
+        _path(**change)
+    assert needle in str(err.value)
+
+
+def test_a_plant_refuses_a_right_hand_side_of_other_sizes_than_its_names() -> None:
+    import dataclasses
+
+    import casadi as ca
+
+    plant = _reactor()
+    x, u, d = ca.SX.sym("x", 4), ca.SX.sym("u", 1), ca.SX.sym("d", 2)
+    rhs = ca.Function("f", [x, u, d], [x])
+    with pytest.raises(ValueError, match=r"sizes \(4, 1, 1\) .* it takes \(4, 1, 2\) -> 4"):
+        dataclasses.replace(plant, rhs=rhs)
+    with pytest.raises(ValueError, match="path constraints must take x of size 4"):
+        dataclasses.replace(plant, path=_path(h=_h(2, n_x=3), names=("a", "b")))
+
+
+def test_check_plant_names_a_disturbance_field_of_the_wrong_length() -> None:
+    from ilcirl_core.config import ConfigError, load_config
+    from ilcirl_core.stages import check_plant
+
+    check_plant(load_config(QUICK))  # the shipped config builds
+    for field, value, allowed in (
+        ("offset", "[-5.0, 1.0]", "1 disturbance inputs ('d',); give one value for all or 1"),
+        ("m", "[0.06, 0.06, 0.06]", "2 online outputs ('T', 'T_J'); give one value for all"),
+        ("n", "[0.005]", "2 lab outputs ('C_A', 'C_B')"),
+    ):
+        cfg = load_config(QUICK, [f"disturbance.{field}={value}"])
+        with pytest.raises(ConfigError, match=rf"'disturbance\.{field}' = \[") as err:
+            check_plant(cfg)
+        assert allowed in str(err.value)
+
+
+def test_check_plant_says_which_plant_its_builder_could_not_make(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from ilcirl_core.config import ConfigError, load_config
+    from ilcirl_core.stages import check_plant
+
+    def broken(p: BatchReactorConfig):
+        if p.kinetics_scale != 1.0:
+            raise RuntimeError("no kinetics fitted for this scale")
+        return make_batch_reactor(p)
+
+    plants = dict(plant_registry._PLANTS)
+    plants["batch_reactor"] = plant_registry.PlantEntry(BatchReactorConfig, broken)
+    monkeypatch.setattr(plant_registry, "_PLANTS", plants)
+    check_plant(load_config(QUICK))
+    cfg = load_config(QUICK, ["disturbance.plant_overrides.kinetics_scale=1.05"])
+    with pytest.raises(ConfigError) as err:
+        check_plant(cfg)
+    assert str(err.value) == (
+        "plant kind 'batch_reactor': building the true plant from the config failed: "
+        "RuntimeError: no kinetics fitted for this scale"
+    )
+
+
+def test_a_run_whose_plant_cannot_be_built_stops_before_prefect_and_mlflow(
+    tmp_path: Path,
+) -> None:
+    source = (EXAMPLES / "heated_tank.py").read_text()
+    broken = source.replace("x0=np.asarray(p.x0, float),", "x0=np.asarray([*p.x0, 0.0], float),")
+    assert broken != source
+    (tmp_path / "heated_tank.py").write_text(broken)
+    data = tmp_path / "data"
+    env = _env(
+        PYTHONPATH=str(tmp_path), ILCIRL_PLANT_MODULES="heated_tank", ILCIRL_DATA_DIR=str(data)
+    )
+    for command in ("run", "status"):
+        res = subprocess.run(
+            [str(ILCIRL), command, "--config", str(TANK)],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert res.returncode == 2, res.stderr[-2000:]
+        assert res.stderr.strip().splitlines()[-1] == (
+            f"ilcirl {command}: plant kind 'heated_tank': building the model from the config "
+            "failed: ValueError: plant 'heated_tank': x0 has shape (3,), expected (2,)"
+        )
+        assert "Traceback" not in res.stderr and "Prefect server" not in res.stderr
+    assert not (data / "mlflow.db").exists()
+    assert not any((data / "artifacts").iterdir())
+
+
+def test_a_sweep_checks_each_scenarios_plants_before_it_starts() -> None:
+    from flows.sweep_grid import branch_configs
+    from ilcirl_core.config import ConfigError
+
+    assert len(branch_configs(str(QUICK), ["paper", "mismatch"], [0, 1])) == 4
+    with pytest.raises(ConfigError, match=r"'disturbance\.v' = \[0\.3, 0\.3\]: 2 values"):
+        branch_configs(str(QUICK), ["paper"], [0], ["disturbance.v=[0.3, 0.3]"])

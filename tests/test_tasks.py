@@ -450,3 +450,25 @@ def test_the_parent_run_says_whether_it_is_the_pipeline_or_the_exploration(
         run = tracker.client.get_run(run_id)
         assert run.data.tags["study"] == study and run.data.tags["kind"] == "pipeline"
         assert run.info.run_name == f"{study}-{cfg.name}"
+
+
+def test_a_task_called_outside_a_prefect_run_publishes_nothing_and_starts_no_server(
+    cfg: ExperimentConfig, store: ArtifactStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without a flow or task run there is nothing to attach Prefect artifacts to; creating
+    them anyway made Prefect start a temporary server of its own (seconds, and a server
+    left for the interpreter's exit to stop)."""
+    import prefect.artifacts
+    from prefect.server.api.server import SubprocessASGIServer
+
+    from tasks.prefect_artifacts import publish_stage_artifacts
+
+    created: list[dict] = []  # (publishing swallows any error: count the calls instead)
+    monkeypatch.setattr(
+        prefect.artifacts, "create_markdown_artifact", lambda **k: created.append(k)
+    )
+    monkeypatch.setattr(prefect.artifacts, "create_link_artifact", lambda **k: created.append(k))
+    monkeypatch.setattr(SubprocessASGIServer, "start", lambda *a, **k: created.append(k))
+    manifest = _rto_manifest(cfg)  # the task's whole path, publishing included
+    assert publish_stage_artifacts(cfg.name, manifest, "store", store) == []
+    assert created == []

@@ -75,3 +75,50 @@ def make_simulator(cfg: ExperimentConfig, plant: BatchPlant) -> Simulator:
     from ilcirl_core.simulate import Simulator
 
     return Simulator(plant, cfg.dt, cfg.time.steps, cfg.time.rk4_substeps)
+
+
+def check_plant(cfg: ExperimentConfig) -> None:
+    """Build the config's plants (the model and the true plant) and check the disturbance
+    section against them, before anything computes.
+
+    The plant section itself is validated when the config is loaded; what only the built
+    plant knows (the sizes its builder gives, a builder that fails) is checked here: a
+    value per disturbance input in ``offset``, ``v``, ``w`` (or one for all), per online
+    output in ``m`` and per lab output in ``n``.
+
+    Raises
+    ------
+    ConfigError
+        Naming the plant kind or the field, the value and what is allowed.
+    """
+    from ilcirl_core.config import ConfigError
+
+    kind = cfg.plant.kind
+    plants = []
+    for what, build in (("the model", model_plant), ("the true plant", true_plant)):
+        try:
+            plants.append(build(cfg))
+        except Exception as err:  # a user's builder: whatever it raises, say where
+            raise ConfigError(
+                f"plant kind {kind!r}: building {what} from the config failed: "
+                f"{type(err).__name__}: {err}"
+            ) from err
+    plant = plants[0]
+    sizes = {
+        "offset": (plant.nd, f"disturbance inputs {plant.disturbance_names}"),
+        "v": (plant.nd, f"disturbance inputs {plant.disturbance_names}"),
+        "w": (plant.nd, f"disturbance inputs {plant.disturbance_names}"),
+        "m": (len(plant.online_outputs), "online outputs " + _names(plant, plant.online_outputs)),
+        "n": (len(plant.quality_outputs), "lab outputs " + _names(plant, plant.quality_outputs)),
+    }
+    for name, (n, of) in sizes.items():
+        value = getattr(cfg.disturbance, name)
+        if isinstance(value, tuple) and len(value) != n:
+            raise ConfigError(
+                f"config field 'disturbance.{name}' = {list(value)}: {len(value)} values, but "
+                f"plant kind {kind!r} has {n} {of}; give one value for all or {n}"
+            )
+
+
+def _names(plant: BatchPlant, idx: tuple[int, ...]) -> str:
+    return str(tuple(plant.state_names[i] for i in idx))
