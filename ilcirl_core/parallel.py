@@ -43,6 +43,22 @@ def one_blas_thread() -> Iterator[None]:
                 os.environ[k] = v
 
 
+@contextlib.contextmanager
+def blas_on_one_thread() -> Iterator[None]:
+    """This process's BLAS on one thread inside the block (restored after).
+
+    What a stage computes must not depend on where it runs: in a worker process (one BLAS
+    thread, :func:`one_blas_thread`) or in the run's own process, whose OpenBLAS would
+    otherwise use every core. Most products give the same bits on any number of threads,
+    but not all: the informer's study of a fed-batch plant with two inputs gave results
+    1e-14 apart on one and on two threads.
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 def die_with_parent(poll_s: float = 0.1) -> None:
     """In a worker process: exit as soon as the process that started it is gone.
 

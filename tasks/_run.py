@@ -27,6 +27,7 @@ from importlib.metadata import PackageNotFoundError, version
 from typing import TYPE_CHECKING
 
 from ilcirl_core.config import ExperimentConfig
+from ilcirl_core.parallel import blas_on_one_thread
 from tasks._pool import bar_position, current_pool, release_bar_position
 from tasks._stage import (
     ProgressHook,
@@ -329,7 +330,8 @@ def _compute_and_store(
         if pool is not None:
             output, figures, seconds = pool.compute(spec.name, cfg, up.tables, up.blobs, bar)
         else:
-            output = spec.compute(cfg, up, bar)
+            with blas_on_one_thread():  # as in the stage processes: the same bits anywhere
+                output = spec.compute(cfg, up, bar)
             seconds = time.perf_counter() - t0
     finally:
         bar.close()

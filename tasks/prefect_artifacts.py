@@ -62,6 +62,17 @@ def stage_markdown(manifest: Manifest, source: Source) -> str:
     return "\n".join(lines) + "\n"
 
 
+def in_a_prefect_run() -> bool:
+    """Whether this code runs inside a Prefect flow or task run (artifacts attach to it).
+
+    Outside one (a task's ``.fn`` called from a notebook or a test) an artifact belongs to
+    no run, and creating it would make Prefect start a temporary server of its own.
+    """
+    from prefect.context import FlowRunContext, TaskRunContext
+
+    return FlowRunContext.get() is not None or TaskRunContext.get() is not None
+
+
 def publish_stage_artifacts(
     config_name: str, manifest: Manifest, source: Source, store: ArtifactStore | ObjectStore
 ) -> list[str]:
@@ -76,9 +87,8 @@ def publish_stage_artifacts(
     is logged.
     """
     from prefect.artifacts import create_link_artifact, create_markdown_artifact
-    from prefect.context import FlowRunContext, TaskRunContext
 
-    if FlowRunContext.get() is None and TaskRunContext.get() is None:
+    if not in_a_prefect_run():
         return []
 
     stage = manifest["stage"]
@@ -125,14 +135,15 @@ class ProgressArtifact:
     """A ``progress(done, total)`` observer that mirrors a stage's progress in Prefect.
 
     The progress artifact is created at the first report (so a stage taken from the store
-    creates none) and updated at most every ``interval_s`` seconds, and at the end.
-    Failures of the API are logged once and then ignored.
+    creates none) and updated at most every ``interval_s`` seconds, and at the end; outside
+    a Prefect run there is none (:func:`in_a_prefect_run`). Failures of the API are logged
+    once and then ignored.
     """
 
     def __init__(self, key: str, label: str, interval_s: float = 2.0) -> None:
         self.key, self.label, self.interval_s = key, label, interval_s
         self.artifact_id: Any = None
-        self.failed = False
+        self.failed = not in_a_prefect_run()  # outside a run: nothing to attach it to
         self._last = -float("inf")
         self._percent = 0.0
 

@@ -302,3 +302,46 @@ def test_a_sweep_checks_each_scenarios_plants_before_it_starts() -> None:
     assert len(branch_configs(str(QUICK), ["paper", "mismatch"], [0, 1])) == 4
     with pytest.raises(ConfigError, match=r"'disturbance\.v' = \[0\.3, 0\.3\]: 2 values"):
         branch_configs(str(QUICK), ["paper"], [0], ["disturbance.v=[0.3, 0.3]"])
+
+
+#: computes rto, ltv and ilc_study through the stage tasks in this process (no stage pool)
+#: on the store of ILCIRL_DATA_DIR and prints ilc_study's table checksums
+THREE_STAGES = """
+import json, sys
+import tasks.ilc_study, tasks.ltv, tasks.rto
+from ilcirl_core.config import load_config
+cfg = load_config(sys.argv[1], ["ilc.batches=2", "ltv.validation_batches=1"])
+rto = tasks.rto.run.fn(cfg).result()
+ltv = tasks.ltv.run.fn(cfg, {"rto": rto}).result()
+ilc = tasks.ilc_study.run.fn(cfg, {"rto": rto, "ltv": ltv}).result()
+print(json.dumps({f: v["sha256"] for f, v in ilc["files"].items() if f.endswith(".parquet")}))
+"""
+
+
+@pytest.mark.slow
+def test_a_stage_in_the_runs_own_process_gives_the_bits_of_a_stage_process(
+    tmp_path: Path,
+) -> None:
+    """A stage process runs BLAS on one thread; the run's own process would use every core.
+    On the fed-batch example the informer's study came out 1e-14 apart on one and on two
+    threads, so a stage computed beside another (in a stage process) and the same stage
+    computed alone (in the run's process) gave different artifacts."""
+    sums = []
+    for threads in ("1", "2"):
+        env = _env(
+            PYTHONPATH=f"{REPO}{os.pathsep}{EXAMPLES}",
+            ILCIRL_PLANT_MODULES="fedbatch_reactor",
+            ILCIRL_DATA_DIR=str(tmp_path / f"data-{threads}"),
+            OPENBLAS_NUM_THREADS=threads,
+            OMP_NUM_THREADS=threads,
+        )
+        res = subprocess.run(
+            [sys.executable, "-c", THREE_STAGES, str(EXAMPLES / "fedbatch_reactor.yaml")],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert res.returncode == 0, res.stderr[-3000:]
+        sums.append(json.loads(res.stdout.splitlines()[-1]))
+    assert sums[0] == sums[1] and "trajectories.parquet" in sums[0]

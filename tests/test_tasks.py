@@ -461,14 +461,20 @@ def test_a_task_called_outside_a_prefect_run_publishes_nothing_and_starts_no_ser
     import prefect.artifacts
     from prefect.server.api.server import SubprocessASGIServer
 
-    from tasks.prefect_artifacts import publish_stage_artifacts
+    from tasks.prefect_artifacts import ProgressArtifact, publish_stage_artifacts
 
     created: list[dict] = []  # (publishing swallows any error: count the calls instead)
     monkeypatch.setattr(
         prefect.artifacts, "create_markdown_artifact", lambda **k: created.append(k)
     )
     monkeypatch.setattr(prefect.artifacts, "create_link_artifact", lambda **k: created.append(k))
+    monkeypatch.setattr(
+        prefect.artifacts, "create_progress_artifact", lambda **k: created.append(k)
+    )
     monkeypatch.setattr(SubprocessASGIServer, "start", lambda *a, **k: created.append(k))
     manifest = _rto_manifest(cfg)  # the task's whole path, publishing included
     assert publish_stage_artifacts(cfg.name, manifest, "store", store) == []
+    progress = ProgressArtifact("quick-rto-progress", "rto")
+    progress(1, 2)
+    progress.finish()
     assert created == []
