@@ -289,6 +289,12 @@ def _one_line(capsys: pytest.CaptureFixture) -> str:
         ("online.episodes=1.0e+12", ["'online.episodes'", "1000000000000", "less than or equal"]),
         ("online.episodes=[1,", ["online.episodes=[1,", "not valid YAML"]),
         ("online.seeds=[-1]", ["'online.seeds.0'", "-1", "greater than or equal to 0"]),
+        # a fixed-length tuple short of items: the field and its length, in one problem
+        (
+            "plant.x0=[1.0]",
+            ["invalid configuration: config field 'plant.x0' = [1.0]: 1 values", "4 needed"],
+        ),
+        ("plant.x0=[1, 0, 323, 323, 1]", ["'plant.x0'", "at most 4 items"]),
     ],
 )
 def test_bad_values_give_one_line_and_rc_2_before_anything_starts(

@@ -60,6 +60,10 @@ def test_progress_artifact_is_created_lazily_and_throttled(monkeypatch) -> None:
 
     monkeypatch.setattr(prefect.artifacts, "create_progress_artifact", create)
     monkeypatch.setattr(prefect.artifacts, "update_progress_artifact", update)
+    import tasks.prefect_artifacts
+
+    # as inside a task run (outside one there is no artifact: tests/test_tasks.py)
+    monkeypatch.setattr(tasks.prefect_artifacts, "in_a_prefect_run", lambda: True)
     p = ProgressArtifact("k", "stage", interval_s=3600)
     p.finish()
     assert calls == []  # nothing reported: no artifact (a stage taken from the store)

@@ -44,6 +44,14 @@ def _format_errors(err: ValidationError) -> str:
                 "own: its module named in ILCIRL_PLANT_MODULES or by an entry point of group "
                 "'ilcirl.plants', docs/own_plant.md)"
             )
+        if (
+            e["type"] == "missing"
+            and isinstance(e["loc"][-1], int)
+            and isinstance(value, list | tuple)
+        ):
+            # an item of a fixed-length tuple: name the field and its length, once
+            loc, shown = loc.rsplit(".", 1)[0], f" = {list(value)!r}"
+            msg = f"{len(value)} values given, {_tuple_length(tuple(e['loc'])[:-1])} needed"
         if e["type"] in ("tuple_type", "list_type") and not isinstance(value, dict | list | tuple):
             msg += f"; give a list, e.g. [{value}]"  # YAML's flow form, as in --set a.b=[1, 2]
         parent, model = _section_at(tuple(e["loc"])[:-1])
@@ -56,8 +64,21 @@ def _format_errors(err: ValidationError) -> str:
                 if parent
                 else (f"not a section; the sections are {known}")
             )
-        lines.append(f"config field '{loc}'{shown}: {msg}")
+        line = f"config field '{loc}'{shown}: {msg}"
+        if line not in lines:  # a tuple short of several items: one line
+            lines.append(line)
     return _one_message(lines)
+
+
+def _tuple_length(loc: tuple[Any, ...]) -> int | str:
+    """The number of items of the fixed-length tuple field at ``loc`` ("more" if unknown)."""
+    _, model = _section_at(loc[:-1])
+    field = model.model_fields.get(str(loc[-1])) if model is not None else None
+    for m in _members(field.annotation) if field is not None else []:
+        args = get_args(m)
+        if get_origin(m) is tuple and args and Ellipsis not in args:
+            return len(args)
+    return "more"
 
 
 def _section_at(loc: tuple[Any, ...]) -> tuple[list[str], type[BaseModel] | None]:
