@@ -153,7 +153,7 @@ def _run_flow(
     actions = plan(list(names), **flags, upstream=upstream_map(stages))
     rows = print_plan(stages, cfg, actions)
     check_upstream_stored(stages, rows, default_store())
-    if any(r.outcome in ("compute", "recompute") for r in rows):
+    if any(r.computes for r in rows):
         from ilcirl_core.stages import check_plant
 
         check_plant(cfg)  # a plant its builder cannot make fails here, before any compute
@@ -211,7 +211,7 @@ def _prestart_stage_pool(stages: Sequence[Any], rows: Sequence[Any]) -> None:
     from flows.registry import upstream_map
     from tasks._pool import prestart, side_by_side
 
-    computing = [r.name for r in rows if r.outcome in ("compute", "recompute")]
+    computing = [r.name for r in rows if r.computes]
     _, workers = side_by_side(computing, upstream_map(stages))
     if workers > 1:
         prestart(workers)

@@ -100,7 +100,7 @@ def estimate_lines(stages: Sequence[Stage], rows: Sequence[PlanRow]) -> list[str
     """The lines that add up a plan's stages to compute: their computation one after the
     other, side by side in the run's processes (when more than one), and the temporary
     Prefect server's start; none when nothing is to compute."""
-    computing = [r for r in rows if r.outcome in ("compute", "recompute")]
+    computing = [r for r in rows if r.computes]
     if not computing:
         return []
     total = sum(r.seconds for r in computing)

@@ -195,7 +195,7 @@ def check_upstream_stored(
     by_name = {r.name: r for r in rows}
     for st in stages:
         row = by_name[st.spec.name]
-        if row.outcome not in ("compute", "recompute"):
+        if not row.computes:
             continue
         missing = [
             u
@@ -233,6 +233,11 @@ class PlanRow:
     outcome: str
     seconds: float
     basis: str
+
+    @property
+    def computes(self) -> bool:
+        """Whether the stage computes in the run (missing, corrupt or refreshed)."""
+        return self.outcome in ("compute", "recompute")
 
 
 def preview(

@@ -17,8 +17,7 @@ from ilcirl_core.plants.photo_production import PhotoProductionConfig, make_phot
 #: the kind a plant section without ``kind`` is read as (the paper's reactor)
 DEFAULT_KIND = "batch_reactor"
 
-#: the kinds the plant modules outside this package added
-PLUGIN_KINDS = load_plugin_plants()
+load_plugin_plants()  # the plant modules outside this package, before the union is built
 
 
 def _plant_kind(value: Any) -> str:
@@ -39,7 +38,6 @@ else:
 
 __all__ = [
     "DEFAULT_KIND",
-    "PLUGIN_KINDS",
     "BatchReactorConfig",
     "PhotoProductionConfig",
     "PlantConfigs",

@@ -94,20 +94,23 @@ def check_plant(cfg: ExperimentConfig) -> None:
     from ilcirl_core.config import ConfigError
 
     kind = cfg.plant.kind
-    plants = []
-    for what, build in (("the model", model_plant), ("the true plant", true_plant)):
+
+    def built(what: str, build: Callable[[ExperimentConfig], BatchPlant]) -> BatchPlant:
         try:
-            plants.append(build(cfg))
+            return build(cfg)
         except Exception as err:  # a user's builder: whatever it raises, say where
             raise ConfigError(
                 f"plant kind {kind!r}: building {what} from the config failed: "
                 f"{type(err).__name__}: {err}"
             ) from err
-    plant = plants[0]
+
+    plant = built("the model", model_plant)
+    built("the true plant", true_plant)
+    inputs = (plant.nd, f"disturbance inputs {plant.disturbance_names}")
     sizes = {
-        "offset": (plant.nd, f"disturbance inputs {plant.disturbance_names}"),
-        "v": (plant.nd, f"disturbance inputs {plant.disturbance_names}"),
-        "w": (plant.nd, f"disturbance inputs {plant.disturbance_names}"),
+        "offset": inputs,
+        "v": inputs,
+        "w": inputs,
         "m": (len(plant.online_outputs), "online outputs " + _names(plant, plant.online_outputs)),
         "n": (len(plant.quality_outputs), "lab outputs " + _names(plant, plant.quality_outputs)),
     }
