@@ -232,7 +232,7 @@ def test_check_plant_names_a_disturbance_field_of_the_wrong_length() -> None:
 
     check_plant(load_config(QUICK))  # the shipped config builds
     for field, value, allowed in (
-        ("offset", "[-5.0, 1.0]", "1 disturbance inputs ('d',); give one value for all or 1"),
+        ("offset", "[-5.0, 1.0]", "1 disturbance input ('d',); give one value for all or 1"),
         ("m", "[0.06, 0.06, 0.06]", "2 online outputs ('T', 'T_J'); give one value for all"),
         ("n", "[0.005]", "2 lab outputs ('C_A', 'C_B')"),
     ):

@@ -106,22 +106,24 @@ def check_plant(cfg: ExperimentConfig) -> None:
 
     plant = built("the model", model_plant)
     built("the true plant", true_plant)
-    inputs = (plant.nd, f"disturbance inputs {plant.disturbance_names}")
+    inputs = ("disturbance input", tuple(plant.disturbance_names))
     sizes = {
         "offset": inputs,
         "v": inputs,
         "w": inputs,
-        "m": (len(plant.online_outputs), "online outputs " + _names(plant, plant.online_outputs)),
-        "n": (len(plant.quality_outputs), "lab outputs " + _names(plant, plant.quality_outputs)),
+        "m": ("online output", _names(plant, plant.online_outputs)),
+        "n": ("lab output", _names(plant, plant.quality_outputs)),
     }
-    for name, (n, of) in sizes.items():
+    for name, (noun, names) in sizes.items():
         value = getattr(cfg.disturbance, name)
+        n = len(names)
         if isinstance(value, tuple) and len(value) != n:
             raise ConfigError(
                 f"config field 'disturbance.{name}' = {list(value)}: {len(value)} values, but "
-                f"plant kind {kind!r} has {n} {of}; give one value for all or {n}"
+                f"plant kind {kind!r} has {n} {noun}{'' if n == 1 else 's'} {names}; "
+                f"give one value for all or {n}"
             )
 
 
-def _names(plant: BatchPlant, idx: tuple[int, ...]) -> str:
-    return str(tuple(plant.state_names[i] for i in idx))
+def _names(plant: BatchPlant, idx: tuple[int, ...]) -> tuple[str, ...]:
+    return tuple(plant.state_names[i] for i in idx)
