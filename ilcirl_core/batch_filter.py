@@ -20,6 +20,48 @@ from ilcirl_core.ltv import LTVModel
 from ilcirl_core.plant import BatchPlant, FloatArray
 
 
+def prior_covariance(
+    Psi_d: FloatArray,
+    N: int,
+    white: float | tuple[float, ...],
+    offset: float | tuple[float, ...] = 0.0,
+) -> FloatArray:
+    """The prior ``P_0`` of the first batch's lifted state (not given by the paper).
+
+    A white disturbance of variance ``white`` at every step, propagated through ``Ψ_d``
+    (the ``Q_k`` of Eq. 28 with ``R_w`` that variance and no ``R_v``), plus a disturbance
+    constant over the batch of variance ``offset``: ``Ψ_d (1 1ᵀ ⊗ diag(offset)) Ψ_dᵀ``.
+
+    Parameters
+    ----------
+    Psi_d
+        Lifted disturbance map ``(N n_x, N n_d)``.
+    N
+        Steps per batch.
+    white, offset
+        Variances in disturbance units², one for every disturbance input or one per input.
+
+    Returns
+    -------
+    FloatArray
+        ``P_0``, ``(N n_x, N n_x)``, with ``1e-12 I`` added so that it is positive definite.
+    """
+    nd = Psi_d.shape[1] // N
+    nxN = Psi_d.shape[0]
+    if isinstance(white, tuple):
+        P0 = batch_noise_covariance(Psi_d, np.diag(white), np.zeros((nd, nd)), N)
+    else:
+        P0 = white * batch_noise_covariance(Psi_d, np.eye(nd), 0 * np.eye(nd), N)
+    P0 = P0 + 1e-12 * np.eye(nxN)
+    if np.any(np.asarray(offset) > 0):
+        S = Psi_d.reshape(nxN, N, nd).sum(axis=1)  # Ψ_d (1 ⊗ I), (N n_x, n_d)
+        if isinstance(offset, tuple):
+            P0 = P0 + (S * np.asarray(offset)) @ S.T
+        else:
+            P0 = P0 + offset * (S @ S.T)
+    return P0
+
+
 class LiftedBatchFilter:
     """The whole-batch Kalman filter of the informer (Sections 2.3-2.4, 3.2.3).
 
@@ -62,14 +104,7 @@ class LiftedBatchFilter:
         nz, ny = len(plant.online_outputs), len(plant.quality_outputs)
         self.R_m = np.maximum(noise.covariance("m", nz), 1e-12 * np.eye(nz))
         self.R_n = np.maximum(noise.covariance("n", ny), 1e-12 * np.eye(ny))
-        # prior P_0 (not given by the paper): a white disturbance of variance P0_scale (K²)
-        # at every step, propagated through Ψ_d (the Q_k of Eq. 28 at unit variance)
-        self.P0 = cfg.P0_scale * batch_noise_covariance(
-            model.Psi_d, np.eye(nd), 0 * np.eye(nd), N
-        ) + 1e-12 * np.eye(N * nx)
-        if cfg.P0_offset_scale > 0:  # plus a batch-constant part: Ψ_d (1 1ᵀ ⊗ I) Ψ_dᵀ
-            S = model.Psi_d.reshape(N * nx, N, nd).sum(axis=1)  # Ψ_d (1 ⊗ I), (N n_x, n_d)
-            self.P0 = self.P0 + cfg.P0_offset_scale * (S @ S.T)
+        self.P0 = prior_covariance(model.Psi_d, N, cfg.P0_scale, cfg.P0_offset_scale)
         self.z_nom = model.x_nom[1:, list(plant.online_outputs)]  # (N, nz)
         self.y_nom = model.x_nom[-1, list(plant.quality_outputs)]
         self._online_idx = np.array([[t * nx + j for j in plant.online_outputs] for t in range(N)])

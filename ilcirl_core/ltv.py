@@ -272,12 +272,13 @@ def validate_ltv(
     *,
     batches: int,
     sigma_u: float,
-    sigma_d: float,
+    sigma_d: float | FloatArray,
 ) -> LTVValidation:
     """Compare the lifted prediction with the nonlinear plant under random perturbations.
 
     Inputs are perturbed by ``N(0, σ_u²)`` (clipped to the input bounds) and the
-    disturbance by ``N(0, σ_d²)``, independently per step.
+    disturbance by ``N(0, σ_d²)``, independently per step (``σ_d`` one value, or one per
+    disturbance input).
     """
     N, nx = model.N, model.nx
     p = sim.plant

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -232,12 +233,15 @@ def test_check_plant_names_a_disturbance_field_of_the_wrong_length() -> None:
 
     check_plant(load_config(QUICK))  # the shipped config builds
     for field, value, allowed in (
-        ("offset", "[-5.0, 1.0]", "1 disturbance input ('d',); give one value for all or 1"),
-        ("m", "[0.06, 0.06, 0.06]", "2 online outputs ('T', 'T_J'); give one value for all"),
-        ("n", "[0.005]", "2 lab outputs ('C_A', 'C_B')"),
+        ("disturbance.offset", "[-5.0, 1.0]", "1 disturbance input ('d',); give one value for"),
+        ("disturbance.m", "[0.06, 0.06, 0.06]", "2 online outputs ('T', 'T_J'); give one value"),
+        ("disturbance.n", "[0.005]", "2 lab outputs ('C_A', 'C_B')"),
+        ("ltv.sigma_d", "[1.0, 1.0]", "1 disturbance input ('d',); give one value for all or 1"),
+        ("ilc.P0_scale", "[]", "0 values, but plant kind 'batch_reactor' has 1 disturbance"),
+        ("ilc.P0_offset_scale", "[1.0, 0.0]", "has 1 disturbance input ('d',)"),
     ):
-        cfg = load_config(QUICK, [f"disturbance.{field}={value}"])
-        with pytest.raises(ConfigError, match=rf"'disturbance\.{field}' = \[") as err:
+        cfg = load_config(QUICK, [f"{field}={value}"])
+        with pytest.raises(ConfigError, match=rf"'{re.escape(field)}' = \[") as err:
             check_plant(cfg)
         assert allowed in str(err.value)
 

@@ -109,6 +109,43 @@ def test_batch_constant_prior_is_added_to_the_white_one(quick):
     )
 
 
+def test_prior_per_disturbance_input_is_the_closed_form(quick):
+    cfg, _rto, _ltv, plant, model = quick
+    N, nx, nd = model.N, model.nx, plant.nd
+    assert nd == 2  # the light's and the feed's channel
+    white, offset = (25.0, 4.0), (400.0, 9.0)
+    own = cfg.ilc.model_copy(update={"P0_scale": white, "P0_offset_scale": offset})
+    P0 = HierarchicalILC(model, plant, own, cfg.disturbance).kf.P0
+    per_step = np.kron(np.eye(N), np.diag(white))  # white over the steps, per input
+    constant = np.kron(np.ones((N, N)), np.diag(offset))  # the same at every step
+    expected = model.Psi_d @ (per_step + constant) @ model.Psi_d.T + 1e-12 * np.eye(N * nx)
+    np.testing.assert_allclose(P0, expected, rtol=1e-10, atol=1e-12 * np.abs(expected).max())
+    # one value per input, all equal, is the one value for all
+    scalar = cfg.ilc.model_copy(update={"P0_scale": 25.0, "P0_offset_scale": 400.0})
+    same = cfg.ilc.model_copy(update={"P0_scale": (25.0,) * nd, "P0_offset_scale": (400.0,) * nd})
+    np.testing.assert_allclose(
+        HierarchicalILC(model, plant, same, cfg.disturbance).kf.P0,
+        HierarchicalILC(model, plant, scalar, cfg.disturbance).kf.P0,
+        rtol=1e-12,
+        atol=1e-14 * np.abs(expected).max(),
+    )
+
+
+def test_ltv_validation_takes_one_disturbance_perturbation_per_input(quick):
+    cfg, rto, ltv, _plant, _model = quick
+    shipped = ltv.tables["validation"]
+
+    def validation(sigma_d: tuple[float, ...]):
+        own = cfg.model_copy(update={"ltv": cfg.ltv.model_copy(update={"sigma_d": sigma_d})})
+        return stages.run_ltv(own, rto.tables).tables["validation"]
+
+    assert cfg.ltv.sigma_d == 1.0  # the same perturbation, given per input: the same draws
+    assert validation((1.0, 1.0)).equals(shipped)
+    light_only = validation((1.0, 0.0))  # the feed channel unperturbed: other responses
+    assert not light_only.equals(shipped)
+    assert (light_only["rms_response"] > 0).all()
+
+
 @pytest.mark.parametrize("reference", ["current", "nominal"])
 def test_move_weight_reference(quick, reference):
     cfg, _rto, _ltv, plant, model = quick

@@ -7,7 +7,7 @@ from collections.abc import Hashable, Sequence
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 
 class ConfigError(ValueError):
@@ -21,6 +21,20 @@ def repeated(values: Sequence[Hashable]) -> list[Hashable]:
 
 class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+def check_per_input(
+    value: float | tuple[float, ...], *, positive: bool
+) -> float | tuple[float, ...]:
+    """A value for every disturbance input or one per input, each ``> 0`` (``positive``)
+    or ``>= 0``; a ``ValueError`` names the bound and the values given."""
+    values = np.asarray(value, float)
+    if np.any(values <= 0 if positive else values < 0):
+        bound = "> 0" if positive else ">= 0"
+        if isinstance(value, tuple):
+            raise ValueError(f"{list(value)} given; each value must be {bound}")
+        raise ValueError(f"must be {bound}")
+    return value
 
 
 class TimeConfig(_Frozen):
@@ -45,12 +59,21 @@ class LTVConfig(_Frozen):
 
     validation_batches: int = Field(20, ge=1, le=10000, description="perturbed batches")
     sigma_u: float = Field(0.1, ge=0, description="validation input perturbation (input units)")
-    sigma_d: float = Field(
-        1.0, ge=0, description="validation disturbance perturbation (disturbance units)"
+    sigma_d: float | tuple[float, ...] = Field(
+        1.0,
+        description=(
+            "validation disturbance perturbation (disturbance units); one value, or one per "
+            "disturbance input"
+        ),
     )
     validation_seed: int = Field(
         0, ge=0, lt=2**31, description="seed of the validation draws (not the study seed)"
     )
+
+    @field_validator("sigma_d")
+    @classmethod
+    def _sigma_d_non_negative(cls, v: float | tuple[float, ...]) -> float | tuple[float, ...]:
+        return check_per_input(v, positive=False)
 
 
 class DisturbanceConfig(_Frozen):
@@ -119,18 +142,20 @@ class ILCConfig(_Frozen):
     batches: int = Field(60, ge=1, le=10_000, description="batches of the ILC study")
     mode: Literal["both", "b2b", "within"] = Field("both", description="informer layers used")
     compare_modes: bool = Field(True, description="also run each layer alone and open loop")
-    P0_scale: float = Field(
+    P0_scale: float | tuple[float, ...] = Field(
         25.0,
-        gt=0,
-        description="prior P_0: white disturbance of this variance (disturbance units²) per step",
+        description=(
+            "prior P_0: white disturbance of this variance (disturbance units²) per step; "
+            "one value, or one per disturbance input"
+        ),
     )
-    P0_offset_scale: float = Field(
+    P0_offset_scale: float | tuple[float, ...] = Field(
         0.0,
-        ge=0,
         description=(
             "prior P_0: variance (disturbance units²) of a disturbance constant over the batch, "
-            "added to the white part (0: white only); lets the first batch's within-batch "
-            "filter carry what the first steps show to the steps ahead"
+            "added to the white part (0: white only; or one per disturbance input); lets the "
+            "first batch's within-batch filter carry what the first steps show to the steps "
+            "ahead"
         ),
     )
     qp_solver: Literal["daqp", "qpoases", "osqp"] = Field(
@@ -176,3 +201,13 @@ class ILCConfig(_Frozen):
             "around the linearization point)"
         ),
     )
+
+    @field_validator("P0_scale")
+    @classmethod
+    def _prior_positive(cls, v: float | tuple[float, ...]) -> float | tuple[float, ...]:
+        return check_per_input(v, positive=True)
+
+    @field_validator("P0_offset_scale")
+    @classmethod
+    def _offset_prior_non_negative(cls, v: float | tuple[float, ...]) -> float | tuple[float, ...]:
+        return check_per_input(v, positive=False)

@@ -78,13 +78,14 @@ def make_simulator(cfg: ExperimentConfig, plant: BatchPlant) -> Simulator:
 
 
 def check_plant(cfg: ExperimentConfig) -> None:
-    """Build the config's plants (the model and the true plant) and check the disturbance
-    section against them, before anything computes.
+    """Build the config's plants (the model and the true plant) and check the fields sized
+    by them, before anything computes.
 
     The plant section itself is validated when the config is loaded; what only the built
     plant knows (the sizes its builder gives, a builder that fails) is checked here: a
-    value per disturbance input in ``offset``, ``v``, ``w`` (or one for all), per online
-    output in ``m`` and per lab output in ``n``.
+    value per disturbance input in ``disturbance.offset``, ``v``, ``w``, ``ltv.sigma_d``,
+    ``ilc.P0_scale`` and ``ilc.P0_offset_scale`` (or one for all), per online output in
+    ``disturbance.m`` and per lab output in ``disturbance.n``.
 
     Raises
     ------
@@ -108,18 +109,22 @@ def check_plant(cfg: ExperimentConfig) -> None:
     built("the true plant", true_plant)
     inputs = ("disturbance input", tuple(plant.disturbance_names))
     sizes = {
-        "offset": inputs,
-        "v": inputs,
-        "w": inputs,
-        "m": ("online output", _names(plant, plant.online_outputs)),
-        "n": ("lab output", _names(plant, plant.quality_outputs)),
+        "disturbance.offset": inputs,
+        "disturbance.v": inputs,
+        "disturbance.w": inputs,
+        "disturbance.m": ("online output", _names(plant, plant.online_outputs)),
+        "disturbance.n": ("lab output", _names(plant, plant.quality_outputs)),
+        "ltv.sigma_d": inputs,
+        "ilc.P0_scale": inputs,
+        "ilc.P0_offset_scale": inputs,
     }
-    for name, (noun, names) in sizes.items():
-        value = getattr(cfg.disturbance, name)
+    for key, (noun, names) in sizes.items():
+        section, name = key.split(".")
+        value = getattr(getattr(cfg, section), name)
         n = len(names)
         if isinstance(value, tuple) and len(value) != n:
             raise ConfigError(
-                f"config field 'disturbance.{name}' = {list(value)}: {len(value)} values, but "
+                f"config field '{key}' = {list(value)}: {len(value)} values, but "
                 f"plant kind {kind!r} has {n} {noun}{'' if n == 1 else 's'} {names}; "
                 f"give one value for all or {n}"
             )
