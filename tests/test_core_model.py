@@ -100,6 +100,35 @@ def test_bad_values_name_field_value_and_range(override, needle):
     assert needle in str(err.value)
 
 
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        (  # one value for all components: the number's error, and that a list would do
+            "disturbance.v=abc",
+            "config field 'disturbance.v' = 'abc': Input should be a valid number, unable to "
+            "parse string as a number (or a list: one value per component)",
+        ),
+        ("disturbance.v={a: 1}", "'disturbance.v': Input should be a valid number (or a list"),
+        (  # one per component: the item's error, by its place in the list
+            "disturbance.m=[0.06, abc]",
+            "config field 'disturbance.m.1' = 'abc': Input should be a valid number, unable to "
+            "parse string as a number",
+        ),
+        ("ilc.P0_scale=[25.0, -1.0]", "'ilc.P0_scale': Value error, [25.0, -1.0] given; each"),
+        ("ilc.P0_scale=0", "'ilc.P0_scale' = 0: Value error, must be > 0"),
+        ("ltv.sigma_d=-1", "'ltv.sigma_d' = -1: Value error, must be >= 0"),
+        ("ilc.P0_offset_scale=[-1.0]", "[-1.0] given; each value must be >= 0"),
+    ],
+)
+def test_a_value_or_one_per_component_says_what_is_wrong_once(override, message):
+    with pytest.raises(ConfigError) as err:
+        load_config(ROOT / "configs" / "quick.yaml", [override])
+    text = str(err.value)
+    assert message in text
+    assert text.startswith("invalid configuration: config field")  # one problem, not two
+    assert "float" not in text  # no member of the union in the field's name
+
+
 def test_a_bad_value_names_the_file_it_came_from_and_the_overrides(tmp_path):
     mine = tmp_path / "mine.yaml"
     mine.write_text("ppo:\n  batch_size: -3\n")

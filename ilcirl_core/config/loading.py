@@ -25,7 +25,7 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
 
 def _format_errors(err: ValidationError) -> str:
-    errors = err.errors()
+    errors = _one_branch(err.errors())
     locs = [tuple(e["loc"]) for e in errors]
     lines = []
     for e in errors:
@@ -68,6 +68,49 @@ def _format_errors(err: ValidationError) -> str:
         if line not in lines:  # a tuple short of several items: one line
             lines.append(line)
     return _one_message(lines)
+
+
+#: what pydantic puts into an error's location for the scalar member of a union
+_SCALAR_TAGS = frozenset({"float", "int", "bool", "str"})
+
+
+def _union_tag_at(loc: tuple[Any, ...]) -> int | None:
+    """Where ``loc`` holds the member of a field of type ``X | tuple[X, ...]`` that pydantic
+    tried (``disturbance.v.float``, ``disturbance.v.tuple[float, ...].1``), else None."""
+    for i in range(1, len(loc)):
+        part = loc[i]
+        if not (isinstance(part, str) and (part in _SCALAR_TAGS or part.startswith("tuple["))):
+            continue
+        _, model = _section_at(loc[: i - 1])
+        field = model.model_fields.get(str(loc[i - 1])) if model is not None else None
+        if field is not None and any(get_origin(m) is tuple for m in _members(field.annotation)):
+            return i
+    return None
+
+
+def _one_branch(errors: list[Any]) -> list[Any]:
+    """The errors of a value given to a field of type ``X | tuple[X, ...]``, from the one
+    member the value was meant for: a list's from the tuple's (its items' errors), any
+    other value's from the scalar's, with a hint that a list is allowed. The member's name
+    is left out of the location, so the error names the field (or its item) as written."""
+    at = [_union_tag_at(tuple(e["loc"])) for e in errors]
+    as_list: dict[tuple[Any, ...], bool] = {}  # per field: was it given a list?
+    for i, e in zip(at, errors, strict=True):
+        if i is not None:
+            field = tuple(e["loc"])[:i]
+            is_list = len(e["loc"]) > i + 1 or isinstance(e.get("input"), list | tuple)
+            as_list[field] = as_list.get(field, False) or is_list
+    out: list[Any] = []
+    for i, e in zip(at, errors, strict=True):
+        if i is None:
+            out.append(e)
+            continue
+        field = tuple(e["loc"])[:i]
+        if str(e["loc"][i]).startswith("tuple[") != as_list[field]:
+            continue  # the member the value was not meant for
+        msg = e["msg"] if as_list[field] else f"{e['msg']} (or a list: one value per component)"
+        out.append({**e, "loc": (*field, *tuple(e["loc"])[i + 1 :]), "msg": msg})
+    return out
 
 
 def _tuple_length(loc: tuple[Any, ...]) -> int | str:
