@@ -29,11 +29,14 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from flows.cli_parser import DEFAULT_CRON, UsageError, build_parser
 from flows.registry import EXPLORATION, PIPELINE, STAGES
 from tasks.settings import LOG_FORMAT
+
+if TYPE_CHECKING:
+    from ilcirl_core.config import ExperimentConfig
 
 log = logging.getLogger("ilcirl")
 
@@ -142,7 +145,7 @@ def _run_flow(
     """``run`` and ``explore``: check, print the plan, then run the pipeline flow (and
     ``then(result)`` before the record's address)."""
     from flows.preflight import preflight, print_plan
-    from flows.registry import check_upstream_stored, load_stages, plan, upstream_map
+    from flows.registry import check_upstream_stored, load_stages, plan, preview, upstream_map
     from flows.store_run import can_skip_prefect, run_from_store
     from tasks._stage import default_store
     from tasks.tracking import Tracker
@@ -151,12 +154,11 @@ def _run_flow(
     path, cfg = preflight(args.config, args.overrides, track=False)
     stages = load_stages(names)
     actions = plan(list(names), **flags, upstream=upstream_map(stages))
-    rows = print_plan(stages, cfg, actions)
-    check_upstream_stored(stages, rows, default_store())
+    rows = preview(stages, cfg, actions, default_store())
     if any(r.computes for r in rows):
-        from ilcirl_core.stages import check_plant
-
-        check_plant(cfg)  # a plant its builder cannot make fails here, before any compute
+        _check_plant(cfg)  # a plant its builder cannot make fails here, before the plan
+    print_plan(stages, cfg, actions, rows)
+    check_upstream_stored(stages, rows, default_store())
     if can_skip_prefect(rows):
         print("  (no temporary Prefect server: nothing runs; the record goes to MLflow)")
         Tracker().check()
@@ -255,12 +257,26 @@ def cmd_status(args: argparse.Namespace) -> int:
             print(f"{'':<12}corrupt: {found.reason} (the next run recomputes it)")
     lines = estimate_lines(stages, rows)
     if lines:
-        from ilcirl_core.stages import check_plant
-
-        check_plant(cfg)  # the run would stop on a plant its builder cannot make: say so
+        _check_plant(cfg)  # the run would stop on a plant its builder cannot make: say so
         print("a run of this config now:")
         print("\n".join(lines))
     return 0
+
+
+def _check_plant(cfg: ExperimentConfig) -> None:
+    """Check the config against its built plant (a ``ConfigError`` stops the command), and
+    warn of the fields a plant of the user's own leaves at the batch reactor's values."""
+    from ilcirl_core.stages import check_plant, reactor_unit_defaults
+
+    check_plant(cfg)
+    unset = reactor_unit_defaults(cfg)
+    if unset:
+        print(
+            f"warning: plant kind {cfg.plant.kind!r} is a plant of your own, but the config "
+            f"leaves {', '.join(unset)} at their defaults, the batch reactor's values in its "
+            "units (K, L/s, K², (mol/L)²): set them in your plant's units (docs/own_plant.md, "
+            '"The config")'
+        )
 
 
 def cmd_serve(args: argparse.Namespace) -> int:

@@ -123,10 +123,14 @@ def estimate_lines(stages: Sequence[Stage], rows: Sequence[PlanRow]) -> list[str
 
 
 def print_plan(
-    stages: Sequence[Stage], cfg: ExperimentConfig, actions: dict[str, Action]
+    stages: Sequence[Stage],
+    cfg: ExperimentConfig,
+    actions: dict[str, Action],
+    rows: list[PlanRow] | None = None,
 ) -> list[PlanRow]:
-    """Print what each stage will do and the estimated compute time; return the plan."""
-    rows = preview(stages, cfg, actions, default_store())
+    """Print what each stage will do and the estimated compute time; return the plan
+    (``rows``, when :func:`flows.registry.preview` has made it already)."""
+    rows = preview(stages, cfg, actions, default_store()) if rows is None else rows
     print(f"plan for config {cfg.name!r} (hash {cfg.config_hash()}):")
     for r in rows:
         when = f"{format_duration(r.seconds)}  ({r.basis})" if r.outcome != "store" else ""

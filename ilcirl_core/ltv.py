@@ -271,14 +271,14 @@ def validate_ltv(
     rng: np.random.Generator,
     *,
     batches: int,
-    sigma_u: float,
+    sigma_u: float | FloatArray,
     sigma_d: float | FloatArray,
 ) -> LTVValidation:
     """Compare the lifted prediction with the nonlinear plant under random perturbations.
 
     Inputs are perturbed by ``N(0, σ_u²)`` (clipped to the input bounds) and the
-    disturbance by ``N(0, σ_d²)``, independently per step (``σ_d`` one value, or one per
-    disturbance input).
+    disturbance by ``N(0, σ_d²)``, independently per step (``σ_u`` one value or one per
+    input, ``σ_d`` one value or one per disturbance input).
     """
     N, nx = model.N, model.nx
     p = sim.plant

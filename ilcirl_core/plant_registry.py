@@ -120,6 +120,15 @@ def plugin_modules() -> list[tuple[str, str]]:
 #: what :func:`load_plugin_plants` could not load, raised by :func:`check_plugin_plants`
 _PLUGIN_PROBLEMS: list[PlantPluginError] = []
 
+#: the kinds registered by the modules of :func:`plugin_modules`
+_PLUGIN_KINDS: set[str] = set()
+
+
+def is_plugin_kind(kind: str) -> bool:
+    """Whether plant kind ``kind`` came from a plant module of the user's (an entry point
+    or ``ILCIRL_PLANT_MODULES``), not from the package."""
+    return kind in _PLUGIN_KINDS
+
 
 def load_plugin_plants() -> list[str]:
     """Import the plant modules of :func:`plugin_modules`; return the kinds they added.
@@ -136,11 +145,14 @@ def load_plugin_plants() -> list[str]:
         try:
             importlib.import_module(module)
         except Exception as err:
-            hint = (
-                " (is its folder on PYTHONPATH, or its package installed?)"
-                if isinstance(err, ModuleNotFoundError) and err.name == module.split(".")[0]
-                else ""
-            )
+            hint = ""
+            if isinstance(err, ModuleNotFoundError) and err.name == module.split(".")[0]:
+                hint = " (is its folder on PYTHONPATH, or its package installed?)"
+            if "/" in module or "\\" in module or module.endswith(".py"):
+                hint = (
+                    " (give the module's name, e.g. 'heated_tank' for heated_tank.py, with "
+                    "its folder on PYTHONPATH, not a file's path)"
+                )
             _PLUGIN_PROBLEMS.append(
                 PlantPluginError(
                     f"plant module {module!r} ({named_by}) could not be imported: "
@@ -157,6 +169,7 @@ def load_plugin_plants() -> list[str]:
                 )
             )
         added += new
+    _PLUGIN_KINDS.update(added)
     return added
 
 

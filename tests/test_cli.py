@@ -292,7 +292,7 @@ def _one_line(capsys: pytest.CaptureFixture) -> str:
         # a fixed-length tuple short of items: the field and its length, in one problem
         (
             "plant.x0=[1.0]",
-            ["invalid configuration: config field 'plant.x0' = [1.0]: 1 values", "4 needed"],
+            ["invalid configuration: config field 'plant.x0' = [1.0]: 1 value given", "4 needed"],
         ),
         ("plant.x0=[1, 0, 323, 323, 1]", ["'plant.x0'", "at most 4 items"]),
     ],

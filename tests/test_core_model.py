@@ -86,7 +86,9 @@ def test_quick_yaml_has_the_same_physics():
         ("plant.Vol=2", "'plant.Vol' = 2: not a field; the fields of 'plant' (kind 'batch_re"),
         ("plant.V=abc", "'plant.V' = 'abc': Input should be a valid number"),
         # the stages group rows by seed: a repeated one would merge two runs into one group
-        ("online.seeds=[3, 0, 3]", "'online.seeds': Value error, [3] given more than once"),
+        ("online.seeds=[3, 0, 3]", "'online.seeds' = [3, 0, 3]: Value error, [3] given more than"),
+        ("plant.x0=[1.0]", "'plant.x0' = [1.0]: 1 value given, 4 needed"),
+        ("time.horizon=[1.0, 2.0]", "'time.horizon' = [1.0, 2.0]: Input should be a valid number"),
         ("exploration.log_stds=[-1, -1.0]", "[-1.0] given more than once"),
         (
             "online.seeds=0",
@@ -114,10 +116,12 @@ def test_bad_values_name_field_value_and_range(override, needle):
             "config field 'disturbance.m.1' = 'abc': Input should be a valid number, unable to "
             "parse string as a number",
         ),
-        ("ilc.P0_scale=[25.0, -1.0]", "'ilc.P0_scale': Value error, [25.0, -1.0] given; each"),
+        ("ilc.P0_scale=[25.0, -1.0]", "'ilc.P0_scale' = [25.0, -1.0]: Value error, item 1 is -1.0"),
+        ("disturbance.v=[0.3, -0.00001]", "'disturbance.v' = [0.3, -1e-05]: Value error, item 1"),
         ("ilc.P0_scale=0", "'ilc.P0_scale' = 0: Value error, must be > 0"),
         ("ltv.sigma_d=-1", "'ltv.sigma_d' = -1: Value error, must be >= 0"),
-        ("ilc.P0_offset_scale=[-1.0]", "[-1.0] given; each value must be >= 0"),
+        ("ilc.P0_offset_scale=[-1.0]", "item 0 is -1.0; each value must be >= 0"),
+        ("ltv.sigma_u=abc", "'ltv.sigma_u' = 'abc': Input should be a valid number, unable"),
     ],
 )
 def test_a_value_or_one_per_component_says_what_is_wrong_once(override, message):

@@ -85,6 +85,7 @@ def test_an_installed_packages_entry_point_adds_its_kind(tmp_path: Path) -> None
 BROKEN = {
     "missing": ("nosuch_plant", None, "No module named 'nosuch_plant' (is its folder on"),
     "silent": ("silent_plant", "x = 1\n", "registered no plant: it must call"),
+    "a path": ("plants/my_plant.py", None, "(give the module's name, e.g. 'heated_tank' for"),
     "raising": ("raising_plant", "raise RuntimeError('bad constant')\n", "RuntimeError: bad"),
     "clash": (
         "clash_plant",
@@ -268,6 +269,36 @@ def test_check_plant_says_which_plant_its_builder_could_not_make(
         "plant kind 'batch_reactor': building the true plant from the config failed: "
         "RuntimeError: no kinetics fitted for this scale"
     )
+
+
+def test_fields_a_plant_of_ones_own_leaves_at_the_reactors_values_are_named(
+    tmp_path: Path,
+) -> None:
+    kept = ("disturbance.offset", "ltv.sigma_u", "ltv.sigma_d", "ilc.P0_scale")
+    text = TANK.read_text()
+    lines = [
+        ln for ln in text.splitlines() if not ln.strip().startswith(("offset:", "sigma_", "P0_"))
+    ]
+    unset = tmp_path / "tank_unset.yaml"
+    unset.write_text("\n".join(lines) + "\n")
+    env = _env(
+        PYTHONPATH=str(EXAMPLES), ILCIRL_PLANT_MODULES="heated_tank", ILCIRL_DATA_DIR=str(tmp_path)
+    )
+    out = {}
+    for name, path in (("shipped", TANK), ("unset", unset)):
+        res = subprocess.run(
+            [str(ILCIRL), "status", "--config", str(path)],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        out[name] = [ln for ln in res.stdout.splitlines() if ln.startswith("warning:")]
+    assert out["shipped"] == []  # the example sets every field in its plant's units
+    (warning,) = out["unset"]
+    assert f"leaves {', '.join(kept)} at their defaults, the batch reactor's values" in warning
+    assert "plant kind 'heated_tank' is a plant of your own" in warning
 
 
 def test_a_run_whose_plant_cannot_be_built_stops_before_prefect_and_mlflow(

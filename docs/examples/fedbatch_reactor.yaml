@@ -19,8 +19,11 @@ disturbance:
   n: [0.0025]              # mol²: n_C from the lab
 ltv:
   validation_batches: 4
+  sigma_u: 0.1             # L/min, both feeds: the validation's input perturbation
+  sigma_d: 1.0             # %, both disturbances
 ilc:
   batches: 8
+  P0_scale: 25.0           # %² per step, both disturbances: the prior (5 % std)
 pretrain:
   episodes: 4
   bc_batches: 6

@@ -19,8 +19,11 @@ disturbance:
   n: 0.0025           # K², the end-of-batch reading
 ltv:
   validation_batches: 4
+  sigma_u: 0.1        # kW, the validation's input perturbation
+  sigma_d: 1.0        # K, its disturbance perturbation
 ilc:
   batches: 8
+  P0_scale: 25.0      # K² per step: the prior of the unknown hall deviation (5 K std)
 pretrain:
   episodes: 4
   bc_batches: 6

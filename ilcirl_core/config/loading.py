@@ -34,7 +34,10 @@ def _format_errors(err: ValidationError) -> str:
         shown_loc, _ = _section_at(tuple(e["loc"]))
         loc = ".".join(shown_loc) or "<root>"
         value = e.get("input")
-        shown = "" if isinstance(value, dict | list | tuple) else f" = {value!r}"
+        if isinstance(value, list | tuple):
+            shown = f" = {list(value)!r}"
+        else:
+            shown = "" if isinstance(value, dict) else f" = {value!r}"
         msg = e["msg"]
         if e["type"] == "union_tag_invalid":  # a section of several kinds (the plant's)
             ctx = e.get("ctx", {})
@@ -51,7 +54,8 @@ def _format_errors(err: ValidationError) -> str:
         ):
             # an item of a fixed-length tuple: name the field and its length, once
             loc, shown = loc.rsplit(".", 1)[0], f" = {list(value)!r}"
-            msg = f"{len(value)} values given, {_tuple_length(tuple(e['loc'])[:-1])} needed"
+            given = f"{len(value)} value{'' if len(value) == 1 else 's'} given"
+            msg = f"{given}, {_tuple_length(tuple(e['loc'])[:-1])} needed"
         if e["type"] in ("tuple_type", "list_type") and not isinstance(value, dict | list | tuple):
             msg += f"; give a list, e.g. [{value}]"  # YAML's flow form, as in --set a.b=[1, 2]
         parent, model = _section_at(tuple(e["loc"])[:-1])

@@ -7,7 +7,7 @@ from collections.abc import Hashable, Sequence
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 
 class ConfigError(ValueError):
@@ -26,13 +26,16 @@ class _Frozen(BaseModel):
 def check_per_input(
     value: float | tuple[float, ...], *, positive: bool
 ) -> float | tuple[float, ...]:
-    """A value for every disturbance input or one per input, each ``> 0`` (``positive``)
-    or ``>= 0``; a ``ValueError`` names the bound and the values given."""
-    values = np.asarray(value, float)
-    if np.any(values <= 0 if positive else values < 0):
-        bound = "> 0" if positive else ">= 0"
-        if isinstance(value, tuple):
-            raise ValueError(f"{list(value)} given; each value must be {bound}")
+    """A value for every component (disturbance input, input, output) or one per
+    component, each ``> 0`` (``positive``) or ``>= 0``; a ``ValueError`` names the first
+    value out of bounds (by its place in the list, counted from 0) and the bound."""
+    bound = "> 0" if positive else ">= 0"
+    values = np.atleast_1d(np.asarray(value, float))
+    bad = np.flatnonzero(values <= 0 if positive else values < 0)
+    if bad.size and isinstance(value, tuple):
+        i = int(bad[0])
+        raise ValueError(f"item {i} is {value[i]}; each value must be {bound}")
+    if bad.size:
         raise ValueError(f"must be {bound}")
     return value
 
@@ -58,7 +61,9 @@ class LTVConfig(_Frozen):
     """Eqs. 1-6: linearization along the nominal trajectory and its validation."""
 
     validation_batches: int = Field(20, ge=1, le=10000, description="perturbed batches")
-    sigma_u: float = Field(0.1, ge=0, description="validation input perturbation (input units)")
+    sigma_u: float | tuple[float, ...] = Field(
+        0.1, description="validation input perturbation (input units); one value, or one per input"
+    )
     sigma_d: float | tuple[float, ...] = Field(
         1.0,
         description=(
@@ -70,9 +75,9 @@ class LTVConfig(_Frozen):
         0, ge=0, lt=2**31, description="seed of the validation draws (not the study seed)"
     )
 
-    @field_validator("sigma_d")
+    @field_validator("sigma_u", "sigma_d")
     @classmethod
-    def _sigma_d_non_negative(cls, v: float | tuple[float, ...]) -> float | tuple[float, ...]:
+    def _non_negative(cls, v: float | tuple[float, ...]) -> float | tuple[float, ...]:
         return check_per_input(v, positive=False)
 
 
@@ -116,12 +121,10 @@ class DisturbanceConfig(_Frozen):
         ),
     )
 
-    @model_validator(mode="after")
-    def _noise_non_negative(self) -> DisturbanceConfig:
-        for name in ("v", "w", "m", "n"):
-            if np.any(np.asarray(getattr(self, name), float) < 0):
-                raise ValueError(f"disturbance.{name}={getattr(self, name)} must be >= 0")
-        return self
+    @field_validator("v", "w", "m", "n")
+    @classmethod
+    def _noise_non_negative(cls, v: float | tuple[float, ...]) -> float | tuple[float, ...]:
+        return check_per_input(v, positive=False)
 
     def variance(self, name: Literal["v", "w", "m", "n"]) -> Any:
         """The variance of noise ``name`` under the configured ``spec``: a float, or an

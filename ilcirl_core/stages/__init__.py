@@ -28,6 +28,7 @@ from ilcirl_core.stages._common import (
     check_plant,
     make_simulator,
     model_plant,
+    reactor_unit_defaults,
     true_plant,
 )
 from ilcirl_core.stages.reads import STAGE_READS
@@ -81,6 +82,7 @@ __all__ = [
     "make_simulator",
     "model_plant",
     "nominal_from_tables",
+    "reactor_unit_defaults",
     "run_baseline",
     "run_compare",
     "run_exploration_study",

@@ -84,8 +84,9 @@ def check_plant(cfg: ExperimentConfig) -> None:
     The plant section itself is validated when the config is loaded; what only the built
     plant knows (the sizes its builder gives, a builder that fails) is checked here: a
     value per disturbance input in ``disturbance.offset``, ``v``, ``w``, ``ltv.sigma_d``,
-    ``ilc.P0_scale`` and ``ilc.P0_offset_scale`` (or one for all), per online output in
-    ``disturbance.m`` and per lab output in ``disturbance.n``.
+    ``ilc.P0_scale`` and ``ilc.P0_offset_scale`` (or one for all), per input in
+    ``ltv.sigma_u``, per online output in ``disturbance.m`` and per lab output in
+    ``disturbance.n``.
 
     Raises
     ------
@@ -109,6 +110,7 @@ def check_plant(cfg: ExperimentConfig) -> None:
     built("the true plant", true_plant)
     inputs = ("disturbance input", tuple(plant.disturbance_names))
     sizes = {
+        "ltv.sigma_u": ("input", tuple(plant.input_names)),
         "disturbance.offset": inputs,
         "disturbance.v": inputs,
         "disturbance.w": inputs,
@@ -124,10 +126,40 @@ def check_plant(cfg: ExperimentConfig) -> None:
         n = len(names)
         if isinstance(value, tuple) and len(value) != n:
             raise ConfigError(
-                f"config field '{key}' = {list(value)}: {len(value)} values, but "
+                f"config field '{key}' = {list(value)}: {len(value)} "
+                f"value{'' if len(value) == 1 else 's'}, but "
                 f"plant kind {kind!r} has {n} {noun}{'' if n == 1 else 's'} {names}; "
                 f"give one value for all or {n}"
             )
+
+
+#: fields in a plant's units whose defaults are the batch reactor's (K, L/s, K², (mol/L)²)
+UNIT_FIELDS = (
+    "disturbance.offset",
+    "disturbance.v",
+    "disturbance.w",
+    "disturbance.m",
+    "disturbance.n",
+    "ltv.sigma_u",
+    "ltv.sigma_d",
+    "ilc.P0_scale",
+)
+
+
+def reactor_unit_defaults(cfg: ExperimentConfig) -> list[str]:
+    """The fields of :data:`UNIT_FIELDS` that the config of a plant of the user's own
+    leaves at their defaults (the batch reactor's values, in its units); empty for the
+    package's plants."""
+    from ilcirl_core.plant_registry import is_plugin_kind
+
+    if not is_plugin_kind(cfg.plant.kind):
+        return []
+    unset = []
+    for key in UNIT_FIELDS:
+        section, name = key.split(".")
+        if name not in getattr(cfg, section).model_fields_set:
+            unset.append(key)
+    return unset
 
 
 def _names(plant: BatchPlant, idx: tuple[int, ...]) -> tuple[str, ...]:

@@ -30,13 +30,14 @@ def run_ltv(cfg: ExperimentConfig, rto: Tables) -> StageOutput:
     x_nom, u_nom = nominal_from_tables(plant, rto)
     model = build_ltv_model(sim, x_nom, u_nom)
     rng = np.random.default_rng([cfg.ltv.validation_seed, 2])  # shared by every study seed
+    sigma_u = cfg.ltv.sigma_u  # one value, or one per input
     sigma_d = cfg.ltv.sigma_d  # one value, or one per disturbance input
     val = validate_ltv(
         model,
         sim,
         rng,
         batches=cfg.ltv.validation_batches,
-        sigma_u=cfg.ltv.sigma_u,
+        sigma_u=np.asarray(sigma_u, float) if isinstance(sigma_u, tuple) else sigma_u,
         sigma_d=np.asarray(sigma_d, float) if isinstance(sigma_d, tuple) else sigma_d,
     )
     vtab = pd.DataFrame(
