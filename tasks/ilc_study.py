@@ -46,7 +46,8 @@ def _report(tables: Mapping[str, pd.DataFrame]) -> list[tuple[str, pd.DataFrame]
         return []
     summary = tables["summary"]
     cols = [c for c in _SUMMARY_COLUMNS if c in summary]
-    return [("ILC convergence (batches 0, 1, 2, 5, 10, last)", summary[cols])]
+    batches = ", ".join(str(b) for b in sorted(summary["batch"].unique()))
+    return [(f"ILC convergence (batches {batches})", summary[cols])]
 
 
 def _work(cfg: ExperimentConfig) -> float:

@@ -122,6 +122,7 @@ def test_bad_values_name_field_value_and_range(override, needle):
         ("ltv.sigma_d=-1", "'ltv.sigma_d' = -1: Value error, must be >= 0"),
         ("ilc.P0_offset_scale=[-1.0]", "item 0 is -1.0; each value must be >= 0"),
         ("ltv.sigma_u=abc", "'ltv.sigma_u' = 'abc': Input should be a valid number, unable"),
+        ("disturbance.m=[0.06, nan]", "'disturbance.m.1' = 'nan': must be a finite number"),
     ],
 )
 def test_a_value_or_one_per_component_says_what_is_wrong_once(override, message):

@@ -199,6 +199,9 @@ def test_report_regenerates_from_artifacts_alone(tmp_path: Path, monkeypatch, ca
     text = page.read_text()
     for title in ("RTO result (Eq. 56)", "ILC convergence", "IL-CIRL vs plain PPO"):
         assert title in text
+    K = cfg.ilc.batches  # the summary's batches, and no batch the study did not run
+    shown = sorted({b for b in (0, 1, 2, 5, 10) if b < K} | {K - 1})
+    assert f"ILC convergence (batches {', '.join(map(str, shown))})" in text
     assert text.count("data:image/png;base64,") >= 15
     # the compare table's header has no pivot's columns name over an empty column
     compare = text[text.index("IL-CIRL vs plain PPO") :]

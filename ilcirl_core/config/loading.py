@@ -280,7 +280,7 @@ def _raw_problems(value: Any, annotation: Any, path: str) -> list[str]:
         return [
             p
             for i, (v, t) in enumerate(zip(value, items, strict=True))
-            for p in _raw_problems(v, t, f"{path}[{i}]")
+            for p in _raw_problems(v, t, f"{path}.{i}")
         ]
     return []
 
