@@ -46,6 +46,17 @@ def _env(**extra: str) -> dict[str, str]:
     return {**env, **extra}
 
 
+def _ilcirl(command: str, config: Path, env: dict[str, str]) -> subprocess.CompletedProcess:
+    """``ilcirl COMMAND --config CONFIG`` in a process of its own, its output captured."""
+    return subprocess.run(
+        [str(ILCIRL), command, "--config", str(config)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
 def _probe(env: dict[str, str]) -> dict:
     res = subprocess.run(
         [sys.executable, "-c", PROBE, *map(str, SHIPPED), str(TANK)],
@@ -108,13 +119,7 @@ def test_a_plant_module_that_does_not_load_stops_a_run_in_one_line(
         (tmp_path / f"{module}.py").write_text(source)
     data = tmp_path / "data"
     env = _env(PYTHONPATH=str(tmp_path), ILCIRL_PLANT_MODULES=module, ILCIRL_DATA_DIR=str(data))
-    res = subprocess.run(
-        [str(ILCIRL), "run", "--config", str(QUICK)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    res = _ilcirl("run", QUICK, env)
     last = res.stderr.strip().splitlines()[-1]
     assert res.returncode == 2, res.stderr[-2000:]
     assert last.startswith(f"ilcirl run: plant module '{module}' (ILCIRL_PLANT_MODULES)"), last
@@ -238,6 +243,11 @@ def test_check_plant_names_a_disturbance_field_of_the_wrong_length() -> None:
         ("disturbance.m", "[0.06, 0.06, 0.06]", "2 online outputs ('T', 'T_J'); give one value"),
         ("disturbance.n", "[0.005]", "2 lab outputs ('C_A', 'C_B')"),
         ("ltv.sigma_d", "[1.0, 1.0]", "1 disturbance input ('d',); give one value for all or 1"),
+        (
+            "ltv.sigma_u",
+            "[0.1, 0.1]",
+            "2 values, but plant kind 'batch_reactor' has 1 input ('F',)",
+        ),
         ("ilc.P0_scale", "[]", "0 values, but plant kind 'batch_reactor' has 1 disturbance"),
         ("ilc.P0_offset_scale", "[1.0, 0.0]", "has 1 disturbance input ('d',)"),
     ):
@@ -286,13 +296,7 @@ def test_fields_a_plant_of_ones_own_leaves_at_the_reactors_values_are_named(
     )
     out = {}
     for name, path in (("shipped", TANK), ("unset", unset)):
-        res = subprocess.run(
-            [str(ILCIRL), "status", "--config", str(path)],
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
+        res = _ilcirl("status", path, env)
         assert res.returncode == 0, res.stderr[-2000:]
         out[name] = [ln for ln in res.stdout.splitlines() if ln.startswith("warning:")]
     assert out["shipped"] == []  # the example sets every field in its plant's units
@@ -313,13 +317,7 @@ def test_a_run_whose_plant_cannot_be_built_stops_before_prefect_and_mlflow(
         PYTHONPATH=str(tmp_path), ILCIRL_PLANT_MODULES="heated_tank", ILCIRL_DATA_DIR=str(data)
     )
     for command in ("run", "status"):
-        res = subprocess.run(
-            [str(ILCIRL), command, "--config", str(TANK)],
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
+        res = _ilcirl(command, TANK, env)
         assert res.returncode == 2, res.stderr[-2000:]
         assert res.stderr.strip().splitlines()[-1] == (
             f"ilcirl {command}: plant kind 'heated_tank': building the model from the config "

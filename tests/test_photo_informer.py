@@ -131,19 +131,22 @@ def test_prior_per_disturbance_input_is_the_closed_form(quick):
     )
 
 
-def test_ltv_validation_takes_one_disturbance_perturbation_per_input(quick):
+def test_ltv_validation_takes_its_perturbations_per_input(quick):
     cfg, rto, ltv, _plant, _model = quick
     shipped = ltv.tables["validation"]
 
-    def validation(sigma_d: tuple[float, ...]):
-        own = cfg.model_copy(update={"ltv": cfg.ltv.model_copy(update={"sigma_d": sigma_d})})
+    def validation(**sigma: tuple[float, ...]):
+        own = cfg.model_copy(update={"ltv": cfg.ltv.model_copy(update=sigma)})
         return stages.run_ltv(own, rto.tables).tables["validation"]
 
-    assert cfg.ltv.sigma_d == 1.0  # the same perturbation, given per input: the same draws
-    assert validation((1.0, 1.0)).equals(shipped)
-    light_only = validation((1.0, 0.0))  # the feed channel unperturbed: other responses
+    # the same perturbations, given per input: the same draws
+    assert (cfg.ltv.sigma_u, cfg.ltv.sigma_d) == (1.0, 1.0)
+    assert validation(sigma_d=(1.0, 1.0)).equals(shipped)
+    assert validation(sigma_u=(1.0, 1.0)).equals(shipped)
+    light_only = validation(sigma_d=(1.0, 0.0))  # the feed channel unperturbed: other responses
     assert not light_only.equals(shipped)
     assert (light_only["rms_response"] > 0).all()
+    assert not validation(sigma_u=(1.0, 0.0)).equals(shipped)  # one input held at nominal
 
 
 @pytest.mark.parametrize("reference", ["current", "nominal"])

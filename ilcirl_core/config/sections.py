@@ -23,6 +23,12 @@ class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
+def per_component(value: float | tuple[float, ...]) -> float | np.ndarray:
+    """A field's value given once for all components or one per component: a float, or an
+    array of one value per component."""
+    return np.asarray(value, float) if isinstance(value, tuple) else float(value)
+
+
 def check_per_input(
     value: float | tuple[float, ...], *, positive: bool
 ) -> float | tuple[float, ...]:
@@ -129,8 +135,7 @@ class DisturbanceConfig(_Frozen):
     def variance(self, name: Literal["v", "w", "m", "n"]) -> Any:
         """The variance of noise ``name`` under the configured ``spec``: a float, or an
         array with one value per component when the config gives one per component."""
-        value = getattr(self, name)
-        var = np.asarray(value, float) if isinstance(value, tuple) else float(value)
+        var = per_component(getattr(self, name))
         return var if self.spec == "variance" else var**2
 
     def covariance(self, name: Literal["v", "w", "m", "n"], size: int) -> Any:

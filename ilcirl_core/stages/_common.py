@@ -121,8 +121,8 @@ def check_plant(cfg: ExperimentConfig) -> None:
         "ilc.P0_offset_scale": inputs,
     }
     for key, (noun, names) in sizes.items():
-        section, name = key.split(".")
-        value = getattr(getattr(cfg, section), name)
+        section, name = _field(cfg, key)
+        value = getattr(section, name)
         n = len(names)
         if isinstance(value, tuple) and len(value) != n:
             raise ConfigError(
@@ -156,10 +156,16 @@ def reactor_unit_defaults(cfg: ExperimentConfig) -> list[str]:
         return []
     unset = []
     for key in UNIT_FIELDS:
-        section, name = key.split(".")
-        if name not in getattr(cfg, section).model_fields_set:
+        section, name = _field(cfg, key)
+        if name not in section.model_fields_set:
             unset.append(key)
     return unset
+
+
+def _field(cfg: ExperimentConfig, key: str) -> tuple[Any, str]:
+    """The section of ``cfg`` that holds the dotted field ``key``, and the field's name."""
+    section, name = key.split(".")
+    return getattr(cfg, section), name
 
 
 def _names(plant: BatchPlant, idx: tuple[int, ...]) -> tuple[str, ...]:

@@ -6,6 +6,7 @@ import numpy as np
 import pandas as pd
 
 from ilcirl_core.config import ExperimentConfig
+from ilcirl_core.config.sections import per_component
 from ilcirl_core.ltv import LTVModel, build_ltv_model, ltv_model_from_matrices, validate_ltv
 from ilcirl_core.plant import BatchPlant
 from ilcirl_core.simulate import Simulator
@@ -30,15 +31,13 @@ def run_ltv(cfg: ExperimentConfig, rto: Tables) -> StageOutput:
     x_nom, u_nom = nominal_from_tables(plant, rto)
     model = build_ltv_model(sim, x_nom, u_nom)
     rng = np.random.default_rng([cfg.ltv.validation_seed, 2])  # shared by every study seed
-    sigma_u = cfg.ltv.sigma_u  # one value, or one per input
-    sigma_d = cfg.ltv.sigma_d  # one value, or one per disturbance input
     val = validate_ltv(
         model,
         sim,
         rng,
         batches=cfg.ltv.validation_batches,
-        sigma_u=np.asarray(sigma_u, float) if isinstance(sigma_u, tuple) else sigma_u,
-        sigma_d=np.asarray(sigma_d, float) if isinstance(sigma_d, tuple) else sigma_d,
+        sigma_u=per_component(cfg.ltv.sigma_u),  # one value, or one per input
+        sigma_d=per_component(cfg.ltv.sigma_d),  # one value, or one per disturbance input
     )
     vtab = pd.DataFrame(
         {
